@@ -1,0 +1,47 @@
+# Two entry points (see README): `make demo` runs the end-to-end DMPO job, `make test` the test suite.
+# Both create .venv with Python 3.12 on first use, install system packages when root on Debian, and
+# install this package (editable) with the exact versions in constraints.txt. Re-runs are fast.
+
+SHELL := /bin/bash
+VENV ?= .venv
+PYTHON ?= $(shell scripts/find_python.sh)
+STAMP := $(VENV)/.dmpo-installed
+export HF_HUB_OFFLINE ?= 1
+export WANDB_MODE ?= disabled
+export MUJOCO_GL ?= egl
+export PYTHONUNBUFFERED := 1
+
+.PHONY: install system-deps test test-all lint demo bench bench-tasks clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml constraints.txt scripts/install_system_deps.sh
+	@scripts/install_system_deps.sh
+	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install -q --upgrade pip
+	$(VENV)/bin/python -m pip install -q -c constraints.txt -e '.[dev]'
+	@touch $@
+
+system-deps:
+	@scripts/install_system_deps.sh
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check lerobot_dmpo torchrl_ext tests examples lerobot_policy_dmpo.py
+
+## The test command: unit + integration tests (real lerobot-train / lerobot-eval / simulators), no slow ones.
+test: $(STAMP) lint
+	$(VENV)/bin/python -m pytest -m "not slow" -q -p no:cacheprovider tests
+
+test-all: $(STAMP)
+	$(VENV)/bin/python -m pytest -q -p no:cacheprovider tests
+
+## The main job: demos -> lerobot-train (BC) -> TorchRL PPO fine-tuning -> lerobot-eval -> report.
+DEMO_ARGS ?=
+demo: $(STAMP)
+	$(VENV)/bin/python examples/demo.py $(DEMO_ARGS)
+
+bench: $(STAMP)
+	$(VENV)/bin/python examples/benchmarks/latency.py
+
+clean:
+	rm -rf $(VENV) outputs

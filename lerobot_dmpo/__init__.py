@@ -1,0 +1,11 @@
+"""DMPO for LeRobot: the ``dmpo`` policy type and the ``maniskill`` / ``gymnasium_robotics`` env types.
+
+Importing this package registers them with LeRobot's config registries; LeRobot's plugin discovery
+imports it through the top-level module ``lerobot_policy_dmpo``.
+"""
+
+from .configuration_dmpo import DMPOConfig
+from .envs import configs as _env_configs  # noqa: F401  (registers --env.type=maniskill / gymnasium_robotics)
+
+__all__ = ["DMPOConfig"]
+__version__ = "0.1.0"

@@ -1,0 +1,233 @@
+"""Configuration of the ``dmpo`` LeRobot policy (Dispersive MeanFlow Policy Optimization)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
+
+from .generative.dispersive import DISPERSIVE_VARIANTS
+from .generative.meanflow import TARGET_METHODS, TIME_SAMPLERS, MeanFlowLossConfig
+
+DISPERSIVE_LAYERS = ("obs_embedding", "early", "mid", "late", "all")
+GENERATORS = ("meanflow", "flow_matching")
+
+
+def _check_choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ValueError(f"`{name}`={value!r} is not supported; choose one of {list(allowed)}")
+
+
+def _check_positive(name: str, value: float, *, strict: bool = True) -> None:
+    if (value <= 0) if strict else (value < 0):
+        raise ValueError(f"`{name}` must be {'> 0' if strict else '>= 0'}, got {value}")
+
+
+@PreTrainedConfig.register_subclass("dmpo")
+@dataclass
+class DMPOConfig(PreTrainedConfig):
+    """Configuration of :class:`~lerobot_dmpo.modeling_dmpo.DMPOPolicy`.
+
+    Inputs: any of ``observation.state``, ``observation.environment_state`` and one or more
+    ``observation.images.*`` cameras (at least one of them). Output: ``action``.
+
+    Args:
+        n_obs_steps: observation history fed to the policy (current step and the ones before).
+        horizon: length of the predicted action chunk.
+        n_action_steps: actions of a chunk executed before re-planning (receding horizon);
+            must satisfy ``n_action_steps <= horizon - n_obs_steps + 1``.
+        normalization_mapping: normalisation per feature type. Actions are min-max normalised to
+            ``[-1, 1]`` so the sampler's clamp is the true action range.
+        generator: ``"meanflow"`` (DMPO: average velocity, one step) or ``"flow_matching"``
+            (the same network trained on ``r = t`` only and sampled with Euler steps; a baseline).
+        hidden_dim / num_blocks: width and number of residual blocks of the velocity MLP.
+        time_embed_dim: size of the sinusoidal embeddings of ``t`` and ``h = t - r``.
+        state_embed_dim: output size of the state / environment-state encoder MLP.
+        dropout: dropout inside the residual blocks.
+        vit_patch_size / vit_width / vit_depth / vit_heads: the small ViT image encoder (a conv stem
+            makes ``vit_patch_size``-pixel patches; image height and width must be multiples of it).
+        image_embed_dim: per-camera output size of the ViT.
+        random_shift_pad: pixels of random-shift augmentation on images during training (0: off).
+        time_sampler / logit_normal_mean / logit_normal_std: distribution of training times.
+        flow_ratio: fraction of each batch trained with ``r = t`` (plain flow matching pairs).
+        target_method: ``"jvp"`` (exact) or ``"finite_difference"`` MeanFlow target.
+        fd_eps: step of the finite-difference target.
+        adaptive_loss_p / adaptive_loss_c: adaptive loss weight ``1 / (err + c) ** p`` (p=0: MSE).
+        num_inference_steps: sampling steps at inference (1 = one network evaluation per chunk).
+        clip_sample_range: actions are clamped to ``[-range, range]`` in normalised units.
+        dispersive_variant: ``"none"`` or one of ``infonce_l2``, ``infonce_cosine``, ``hinge``,
+            ``covariance``.
+        dispersive_weight / dispersive_tau / dispersive_margin: lambda, temperature and hinge margin.
+        dispersive_layer: where the features are taken: the observation embedding, or the first /
+            middle / last / all residual blocks of the velocity network.
+        use_ema / ema_decay / ema_warmup: exponential moving average of the weights (updated after
+            every optimiser step, used for inference); the decay ramps up as
+            ``min(ema_decay, (1 + n) / (ema_warmup + n))``.
+        exploration_sigma_min / exploration_sigma_max: bounds of the learned exploration std used by
+            PPO fine-tuning (normalised action units); unused in behaviour cloning.
+        optimizer_* / scheduler_*: presets used by ``lerobot-train``.
+    """
+
+    # Inputs / structure
+    n_obs_steps: int = 1
+    horizon: int = 8
+    n_action_steps: int = 4
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MIN_MAX,
+            "ENV": NormalizationMode.MIN_MAX,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+    drop_n_last_frames: int | None = None  # default: horizon - n_action_steps - n_obs_steps + 1
+
+    # Generator and velocity network
+    generator: str = "meanflow"
+    hidden_dim: int = 256
+    num_blocks: int = 3
+    time_embed_dim: int = 64
+    state_embed_dim: int = 128
+    dropout: float = 0.0
+
+    # Image encoder (small ViT)
+    vit_patch_size: int = 8
+    vit_width: int = 128
+    vit_depth: int = 1
+    vit_heads: int = 4
+    image_embed_dim: int = 128
+    random_shift_pad: int = 4
+
+    # MeanFlow objective
+    time_sampler: str = "logit_normal"
+    logit_normal_mean: float = -0.4
+    logit_normal_std: float = 1.0
+    flow_ratio: float = 0.5
+    target_method: str = "jvp"
+    fd_eps: float = 1e-3
+    adaptive_loss_p: float = 0.5
+    adaptive_loss_c: float = 1e-3
+
+    # Inference
+    num_inference_steps: int = 1
+    clip_sample_range: float = 1.0
+
+    # Dispersive regularisation
+    dispersive_variant: str = "infonce_l2"
+    dispersive_weight: float = 0.5
+    dispersive_tau: float = 0.5
+    dispersive_margin: float = 1.0
+    dispersive_layer: str = "obs_embedding"
+
+    # Weight averaging
+    use_ema: bool = True
+    ema_decay: float = 0.995
+    ema_warmup: int = 10
+
+    # PPO fine-tuning exploration noise (used by torchrl_ext)
+    exploration_sigma_min: float = 0.01
+    exploration_sigma_max: float = 0.2
+
+    # Training presets
+    optimizer_lr: float = 3e-4
+    optimizer_betas: tuple[float, float] = (0.9, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 1e-6
+    optimizer_grad_clip_norm: float = 10.0
+    scheduler_name: str = "cosine"
+    scheduler_warmup_steps: int = 100
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_choice("generator", self.generator, GENERATORS)
+        _check_choice("time_sampler", self.time_sampler, TIME_SAMPLERS)
+        _check_choice("target_method", self.target_method, TARGET_METHODS)
+        _check_choice("dispersive_variant", self.dispersive_variant, ("none", *DISPERSIVE_VARIANTS))
+        _check_choice("dispersive_layer", self.dispersive_layer, DISPERSIVE_LAYERS)
+        for name in ("n_obs_steps", "horizon", "n_action_steps", "hidden_dim", "num_blocks", "time_embed_dim",
+                     "state_embed_dim", "vit_patch_size", "vit_width", "vit_depth", "vit_heads",
+                     "image_embed_dim", "num_inference_steps"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"`{name}` must be a positive integer, got {value!r}")
+        if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
+            raise ValueError(
+                f"`n_action_steps`={self.n_action_steps} must be <= horizon - n_obs_steps + 1 "
+                f"= {self.horizon - self.n_obs_steps + 1}"
+            )
+        if self.vit_width % self.vit_heads:
+            raise ValueError(f"`vit_width`={self.vit_width} must be divisible by `vit_heads`={self.vit_heads}")
+        for name in ("dispersive_weight", "random_shift_pad", "dropout"):
+            _check_positive(name, getattr(self, name), strict=False)
+        for name in ("dispersive_tau", "dispersive_margin", "clip_sample_range", "optimizer_lr"):
+            _check_positive(name, getattr(self, name))
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"`ema_decay` must be in [0, 1), got {self.ema_decay}")
+        if not 0 < self.exploration_sigma_min < self.exploration_sigma_max:
+            raise ValueError(
+                "`exploration_sigma_min` and `exploration_sigma_max` must satisfy 0 < min < max, got "
+                f"{self.exploration_sigma_min}, {self.exploration_sigma_max}"
+            )
+        if self.drop_n_last_frames is None:
+            self.drop_n_last_frames = self.horizon - self.n_action_steps - self.n_obs_steps + 1
+        # Validates the MeanFlow fields (range checks live with the maths).
+        self.meanflow_loss_config()
+
+    def meanflow_loss_config(self) -> MeanFlowLossConfig:
+        return MeanFlowLossConfig(
+            time_sampler=self.time_sampler,
+            logit_normal_mean=self.logit_normal_mean,
+            logit_normal_std=self.logit_normal_std,
+            flow_ratio=1.0 if self.generator == "flow_matching" else self.flow_ratio,
+            target_method=self.target_method,
+            fd_eps=self.fd_eps,
+            adaptive_p=self.adaptive_loss_p,
+            adaptive_c=self.adaptive_loss_c,
+        )
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> DiffuserSchedulerConfig:
+        return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
+
+    def validate_features(self) -> None:
+        if self.action_feature is None:
+            raise ValueError(
+                "dmpo needs an `action` output feature (FeatureType.ACTION, shape (action_dim,)); "
+                f"got output_features={list((self.output_features or {}).keys())}"
+            )
+        if self.robot_state_feature is None and self.env_state_feature is None and not self.image_features:
+            raise ValueError(
+                "dmpo needs at least one input among `observation.state`, `observation.environment_state` "
+                f"and `observation.images.*`; got input_features={list((self.input_features or {}).keys())}"
+            )
+        for key, ft in self.image_features.items():
+            if len(ft.shape) != 3:
+                raise ValueError(f"image feature `{key}` must have shape (C, H, W), got {ft.shape}")
+            _, h, w = ft.shape
+            if h % self.vit_patch_size or w % self.vit_patch_size:
+                raise ValueError(
+                    f"image feature `{key}` has size {h}x{w}, which the ViT cannot cut into "
+                    f"`vit_patch_size`={self.vit_patch_size} patches; resize the images or set "
+                    "--policy.vit_patch_size to a divisor of both sides"
+                )
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(1 - self.n_obs_steps, 1))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(1 - self.n_obs_steps, 1 - self.n_obs_steps + self.horizon))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None

@@ -1,0 +1,44 @@
+"""Plain (instantaneous-velocity) flow matching on the same path as MeanFlow.
+
+Same conventions as :mod:`lerobot_dmpo.generative.meanflow`: ``z_t = (1 - t) a + t e``,
+``v = e - a``. A velocity network with the MeanFlow signature ``u_fn(z, t, r)`` is a flow-matching
+network when called with ``r = t`` (``h = 0``), so both heads share one network class.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .meanflow import MeanFlowLossConfig, VelocityFn, _bcast, interpolate, sample_times, time_grid
+
+
+def flow_matching_loss(
+    u_fn: VelocityFn,
+    action: Tensor,
+    cfg: MeanFlowLossConfig,
+    *,
+    noise: Tensor | None = None,
+    t: Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> Tensor:
+    """Per-sample ``(B,)`` conditional flow-matching loss ``||u(z_t, t, t) - (e - a)||^2``."""
+    if noise is None:
+        noise = torch.randn(action.shape, device=action.device, dtype=action.dtype, generator=generator)
+    if t is None:
+        t, _ = sample_times(action.shape[0], cfg, device=action.device, dtype=action.dtype, generator=generator)
+    z = interpolate(action, noise, t)
+    return (u_fn(z, t, t) - (noise - action)).pow(2).flatten(1).sum(dim=1)
+
+
+def euler_sample(u_fn: VelocityFn, noise: Tensor, num_steps: int, *, clip: float | None = 1.0) -> Tensor:
+    """Integrate ``dz/dt = v`` from ``t = 1`` to ``0`` with ``num_steps`` Euler steps."""
+    grid = time_grid(num_steps, device=noise.device, dtype=noise.dtype)
+    z = noise
+    b = z.shape[0]
+    for k in range(num_steps):
+        t = grid[k].expand(b)
+        z = z - _bcast(t - grid[k + 1].expand(b), z) * u_fn(z, t, t)
+    if clip is not None:
+        z = z.clamp(-clip, clip)
+    return z

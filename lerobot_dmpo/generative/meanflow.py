@@ -1,0 +1,249 @@
+"""MeanFlow: learning the *average* velocity so one network evaluation maps noise to data.
+
+Conventions (the single source of truth for the whole package, see DESIGN.md §2):
+
+* Path ``z_t = (1 - t) * a + t * e`` with ``e ~ N(0, I)``: ``t = 1`` is noise, ``t = 0`` is data,
+  and the instantaneous velocity along it is ``v = dz/dt = e - a``.
+* The network ``u(z, t, r)`` predicts the average velocity over ``[r, t]`` (``r <= t``):
+  ``z_r = z_t - (t - r) * u(z_t, t, r)``.
+* MeanFlow identity (differentiate ``(t - r) u = int_r^t v`` in ``t``):
+  ``u = v - (t - r) * d/dt u(z_t, t, r)`` where the total derivative follows the path,
+  i.e. it is the JVP of ``u`` along the tangent ``(dz/dt, dt/dt, dr/dt) = (v, 1, 0)``.
+
+Everything here is pure torch (no LeRobot import) and works on any trailing action shape.
+``u_fn`` is any callable ``u_fn(z, t, r) -> u`` with ``z`` of shape ``(B, *S)`` and ``t, r`` of
+shape ``(B,)``; observation conditioning is closed over by the caller.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import torch
+from torch import Tensor
+
+VelocityFn = Callable[[Tensor, Tensor, Tensor], Tensor]
+
+TIME_SAMPLERS = ("logit_normal", "uniform")
+TARGET_METHODS = ("jvp", "finite_difference")
+
+
+@dataclass
+class MeanFlowLossConfig:
+    """Hyper-parameters of the MeanFlow training objective.
+
+    Args:
+        time_sampler: distribution of the two raw times, one of ``TIME_SAMPLERS``.
+        logit_normal_mean / logit_normal_std: parameters of ``sigmoid(N(mean, std))``.
+        flow_ratio: fraction of the batch with ``r = t`` (plain flow-matching pairs). Policy
+            papers use 0.5, the image MeanFlow paper 0.25.
+        target_method: ``"jvp"`` (exact, one forward-mode pass) or ``"finite_difference"``
+            (central difference along ``(v, 1, 0)``; for backends without forward-mode AD).
+        fd_eps: step of the central difference, in units of ``t``.
+        adaptive_p / adaptive_c: adaptive weight ``w = sg(1 / (err + c) ** p)``; ``p = 0`` is MSE.
+    """
+
+    time_sampler: str = "logit_normal"
+    logit_normal_mean: float = -0.4
+    logit_normal_std: float = 1.0
+    flow_ratio: float = 0.5
+    target_method: str = "jvp"
+    fd_eps: float = 1e-3
+    adaptive_p: float = 0.5
+    adaptive_c: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if self.time_sampler not in TIME_SAMPLERS:
+            raise ValueError(f"time_sampler={self.time_sampler!r} is unknown; choose one of {TIME_SAMPLERS}")
+        if self.target_method not in TARGET_METHODS:
+            raise ValueError(
+                f"target_method={self.target_method!r} is unknown; choose one of {TARGET_METHODS}"
+            )
+        if not 0.0 <= self.flow_ratio <= 1.0:
+            raise ValueError(f"flow_ratio must be in [0, 1], got {self.flow_ratio}")
+        if self.logit_normal_std <= 0:
+            raise ValueError(f"logit_normal_std must be > 0, got {self.logit_normal_std}")
+        if self.fd_eps <= 0:
+            raise ValueError(f"fd_eps must be > 0, got {self.fd_eps}")
+        if self.adaptive_p < 0 or self.adaptive_c <= 0:
+            raise ValueError(
+                f"adaptive_p must be >= 0 and adaptive_c > 0, got p={self.adaptive_p}, c={self.adaptive_c}"
+            )
+
+
+def _bcast(x: Tensor, like: Tensor) -> Tensor:
+    """Reshape a per-sample ``(B,)`` tensor so it broadcasts against ``like`` of shape ``(B, *S)``."""
+    return x.reshape(x.shape[0], *([1] * (like.dim() - 1)))
+
+
+def sample_times(
+    batch_size: int,
+    cfg: MeanFlowLossConfig,
+    *,
+    device: torch.device | str = "cpu",
+    dtype: torch.dtype = torch.float32,
+    generator: torch.Generator | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Draw ``(t, r)`` with ``0 <= r <= t <= 1``, each ``(B,)``.
+
+    Two independent times are drawn, sorted (``t = max``, ``r = min``), and a ``flow_ratio``
+    fraction of the batch gets ``r = t``.
+    """
+    shape = (batch_size, 2)
+    if cfg.time_sampler == "logit_normal":
+        raw = torch.randn(shape, device=device, dtype=dtype, generator=generator)
+        times = torch.sigmoid(raw * cfg.logit_normal_std + cfg.logit_normal_mean)
+    else:
+        times = torch.rand(shape, device=device, dtype=dtype, generator=generator)
+    t = times.max(dim=1).values
+    r = times.min(dim=1).values
+    flow_mask = torch.rand(batch_size, device=device, dtype=dtype, generator=generator) < cfg.flow_ratio
+    r = torch.where(flow_mask, t, r)
+    return t, r
+
+
+def interpolate(action: Tensor, noise: Tensor, t: Tensor) -> Tensor:
+    """``z_t = (1 - t) a + t e`` for per-sample ``t`` of shape ``(B,)``."""
+    tb = _bcast(t, action)
+    return (1.0 - tb) * action + tb * noise
+
+
+def meanflow_target(
+    u_fn: VelocityFn,
+    z: Tensor,
+    t: Tensor,
+    r: Tensor,
+    v: Tensor,
+    *,
+    method: str = "jvp",
+    fd_eps: float = 1e-3,
+    has_aux: bool = False,
+) -> tuple[Tensor, Tensor, Any]:
+    """Prediction and stop-gradient MeanFlow target.
+
+    Returns ``(u, u_tgt, aux)`` where ``u = u_fn(z, t, r)`` carries gradients and
+    ``u_tgt = sg(v - (t - r) * du/dt)`` with ``du/dt`` the derivative along ``(v, 1, 0)``.
+
+    ``method="jvp"`` gets ``u`` and ``du/dt`` from a single ``torch.func.jvp`` pass (the primal it
+    returns is differentiable w.r.t. the parameters). ``method="finite_difference"`` uses
+    ``(u(z + eps v, t + eps, r) - u(z - eps v, t - eps, r)) / (2 eps)`` and a separate primal.
+
+    With ``has_aux=True``, ``u_fn`` returns ``(u, aux)`` (e.g. hooked hidden features for the
+    dispersive loss); ``aux`` comes from the differentiable primal pass, unwrapped from the
+    forward-mode transform. Otherwise ``aux`` is None.
+    """
+    if method == "jvp":
+        tangents = (v, torch.ones_like(t), torch.zeros_like(r))
+        if has_aux:
+            u, dudt, aux = torch.func.jvp(u_fn, (z, t, r), tangents, has_aux=True)
+        else:
+            (u, dudt), aux = torch.func.jvp(u_fn, (z, t, r), tangents), None
+    elif method == "finite_difference":
+        out = u_fn(z, t, r)
+        u, aux = out if has_aux else (out, None)
+        with torch.no_grad():
+            eps_t = torch.full_like(t, fd_eps)
+            eps_z = _bcast(eps_t, z)
+            u_plus = u_fn(z + eps_z * v, t + eps_t, r)
+            u_minus = u_fn(z - eps_z * v, t - eps_t, r)
+            if has_aux:
+                u_plus, u_minus = u_plus[0], u_minus[0]
+            dudt = (u_plus - u_minus) / (2.0 * eps_z)
+    else:
+        raise ValueError(f"target method {method!r} is unknown; choose one of {TARGET_METHODS}")
+    u_tgt = (v - _bcast(t - r, z) * dudt).detach()
+    return u, u_tgt, aux
+
+
+def adaptive_weighted_loss(pred: Tensor, target: Tensor, p: float = 0.5, c: float = 1e-3) -> Tensor:
+    """Per-sample ``(B,)`` loss ``sg(w) * err`` with ``err = ||pred - target||^2`` summed over
+    all non-batch dims and ``w = 1 / (err + c) ** p``. ``p = 0`` is the plain summed squared error."""
+    err = (pred - target).pow(2).flatten(1).sum(dim=1)
+    if p == 0:
+        return err
+    weight = 1.0 / (err.detach() + c).pow(p)
+    return weight * err
+
+
+class MeanFlowLoss(NamedTuple):
+    """Per-sample loss ``(B,)`` (the caller reduces), detached diagnostics, and ``u_fn``'s aux.
+
+    ``mse``: unweighted error to the MeanFlow target. ``fm_mse``: plain flow-matching error
+    ``||u(z, t, t) - v||^2`` on the ``r = t`` part of the batch (NaN if that part is empty).
+    """
+
+    loss: Tensor
+    mse: Tensor
+    fm_mse: Tensor
+    aux: Any = None
+
+
+def meanflow_loss(
+    u_fn: VelocityFn,
+    action: Tensor,
+    cfg: MeanFlowLossConfig,
+    *,
+    noise: Tensor | None = None,
+    t: Tensor | None = None,
+    r: Tensor | None = None,
+    generator: torch.Generator | None = None,
+    has_aux: bool = False,
+) -> MeanFlowLoss:
+    """MeanFlow training loss for a batch of (normalized) actions ``(B, *S)``.
+
+    Noise and times are drawn here unless given. See :func:`meanflow_target` for ``has_aux``.
+    """
+    b = action.shape[0]
+    if noise is None:
+        noise = torch.randn(action.shape, device=action.device, dtype=action.dtype, generator=generator)
+    if t is None or r is None:
+        t, r = sample_times(b, cfg, device=action.device, dtype=action.dtype, generator=generator)
+    z = interpolate(action, noise, t)
+    v = noise - action
+    u, u_tgt, aux = meanflow_target(
+        u_fn, z, t, r, v, method=cfg.target_method, fd_eps=cfg.fd_eps, has_aux=has_aux
+    )
+    loss = adaptive_weighted_loss(u, u_tgt, cfg.adaptive_p, cfg.adaptive_c)
+    with torch.no_grad():
+        sq_err = (u - u_tgt).pow(2).flatten(1).sum(dim=1)
+        fm = t == r
+        fm_mse = sq_err[fm].mean() if fm.any() else torch.full((), float("nan"), device=action.device)
+    return MeanFlowLoss(loss, sq_err.mean(), fm_mse, aux)
+
+
+def time_grid(num_steps: int, *, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> Tensor:
+    """``t_k = 1 - k / K`` for ``k = 0..K``: ``(K + 1,)`` from 1 (noise) to 0 (data)."""
+    if num_steps < 1:
+        raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+    return torch.linspace(1.0, 0.0, num_steps + 1, device=device, dtype=dtype)
+
+
+def meanflow_step(u_fn: VelocityFn, z: Tensor, t: float | Tensor, r: float | Tensor) -> Tensor:
+    """One jump ``z_r = z_t - (t - r) u(z_t, t, r)`` for scalar or per-sample times."""
+    b = z.shape[0]
+    t_vec = torch.as_tensor(t, device=z.device, dtype=z.dtype).expand(b)
+    r_vec = torch.as_tensor(r, device=z.device, dtype=z.dtype).expand(b)
+    return z - _bcast(t_vec - r_vec, z) * u_fn(z, t_vec, r_vec)
+
+
+def meanflow_sample(
+    u_fn: VelocityFn,
+    noise: Tensor,
+    num_steps: int = 1,
+    *,
+    clip: float | None = 1.0,
+) -> Tensor:
+    """Map noise ``(B, *S)`` to actions with ``num_steps`` MeanFlow jumps on ``t_k = 1 - k/K``.
+
+    ``num_steps = 1`` is the one-evaluation policy ``a = e - u(e, 1, 0)``. The result is clamped to
+    ``[-clip, clip]`` (the normalized action range) unless ``clip`` is None.
+    """
+    grid = time_grid(num_steps, device=noise.device, dtype=noise.dtype)
+    z = noise
+    for k in range(num_steps):
+        z = meanflow_step(u_fn, z, grid[k], grid[k + 1])
+    if clip is not None:
+        z = z.clamp(-clip, clip)
+    return z

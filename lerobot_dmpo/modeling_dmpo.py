@@ -1,0 +1,261 @@
+"""The ``dmpo`` LeRobot policy: a MeanFlow action-chunk generator with dispersive regularisation.
+
+``DMPOPolicy`` is the thin LeRobot-facing layer (queues, ``select_action``, ``forward``, EMA);
+``DMPOModel`` holds the networks and calls the maths in :mod:`lerobot_dmpo.generative`.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections import deque
+
+import torch
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.utils import populate_queues
+from lerobot.utils.constants import ACTION
+from torch import Tensor, nn
+
+from .configuration_dmpo import DMPOConfig
+from .generative.dispersive import FeatureCapture, dispersive_loss
+from .generative.flow import euler_sample, flow_matching_loss
+from .generative.meanflow import meanflow_loss, meanflow_sample
+from .nn.encoders import ObservationEncoder
+from .nn.velocity import ExplorationStd, ResidualMLPVelocity, select_blocks
+
+
+class DMPOModel(nn.Module):
+    """Observation encoder + average-velocity network (+ the exploration std used by PPO).
+
+    All tensors are normalised (the LeRobot processors do that). Observations carry a time axis:
+    states ``(B, n_obs_steps, D)``, images ``(B, n_obs_steps, C, H, W)``; actions are chunks
+    ``(B, horizon, action_dim)``.
+    """
+
+    def __init__(self, config: DMPOConfig):
+        super().__init__()
+        self.config = config
+        state_dims = {}
+        if config.robot_state_feature is not None:
+            state_dims["observation.state"] = config.robot_state_feature.shape[0]
+        for key, ft in (config.input_features or {}).items():
+            if ft.type.name == "ENV":
+                state_dims[key] = ft.shape[0]
+        image_shapes = {k: tuple(ft.shape) for k, ft in config.image_features.items()}
+        self.input_keys = [*state_dims, *image_shapes]
+        self.action_dim = config.action_feature.shape[0]
+        self.encoder = ObservationEncoder(
+            state_dims=state_dims,
+            image_shapes=image_shapes,
+            n_obs_steps=config.n_obs_steps,
+            state_embed_dim=config.state_embed_dim,
+            image_embed_dim=config.image_embed_dim,
+            vit_kwargs={
+                "patch_size": config.vit_patch_size, "width": config.vit_width,
+                "depth": config.vit_depth, "heads": config.vit_heads,
+            },
+            random_shift_pad=config.random_shift_pad,
+        )
+        self.velocity = ResidualMLPVelocity(
+            horizon=config.horizon,
+            action_dim=self.action_dim,
+            cond_dim=self.encoder.out_dim,
+            hidden_dim=config.hidden_dim,
+            num_blocks=config.num_blocks,
+            time_embed_dim=config.time_embed_dim,
+            dropout=config.dropout,
+        )
+        self.exploration_std = ExplorationStd(
+            config.horizon, self.action_dim, self.encoder.out_dim,
+            config.exploration_sigma_min, config.exploration_sigma_max,
+        )
+        self.loss_cfg = config.meanflow_loss_config()
+        use_hidden = config.dispersive_variant != "none" and config.dispersive_layer != "obs_embedding"
+        self.capture = FeatureCapture(select_blocks(self.velocity.blocks, config.dispersive_layer)) if use_hidden else None
+
+    def encode(self, obs: dict[str, Tensor]) -> Tensor:
+        """Observation embedding ``(B, cond_dim)``."""
+        return self.encoder(obs)
+
+    def u(self, z: Tensor, t: Tensor, r: Tensor, cond: Tensor) -> Tensor:
+        """Average velocity over ``[r, t]``: ``(B, horizon, action_dim)``."""
+        return self.velocity(z, t, r, cond)
+
+    def sample(self, cond: Tensor, noise: Tensor, num_steps: int | None = None) -> Tensor:
+        """Normalised action chunk from noise ``(B, horizon, action_dim)`` in ``num_steps`` evaluations."""
+        steps = num_steps or self.config.num_inference_steps
+        clip = self.config.clip_sample_range
+        def u_fn(z, t, r):
+            return self.u(z, t, r, cond)
+        if self.config.generator == "flow_matching":
+            return euler_sample(u_fn, noise, steps, clip=clip)
+        return meanflow_sample(u_fn, noise, steps, clip=clip)
+
+    def generate_actions(self, obs: dict[str, Tensor], noise: Tensor | None = None, num_steps: int | None = None) -> Tensor:
+        cond = self.encode(obs)
+        if noise is None:
+            noise = torch.randn(cond.shape[0], self.config.horizon, self.action_dim, device=cond.device, dtype=cond.dtype)
+        return self.sample(cond, noise, num_steps)
+
+    def compute_loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+        """Per-sample BC loss ``(B,)`` = generator loss + lambda * dispersive loss, and diagnostics."""
+        cfg = self.config
+        actions = batch[ACTION]  # (B, horizon, action_dim)
+        cond = self.encode(batch)
+        capture = self.capture
+
+        def u_fn(z, t, r):
+            if capture is None:
+                return self.u(z, t, r, cond), []
+            with capture.capture() as feats:
+                u = self.u(z, t, r, cond)
+            return u, list(feats)
+
+        if cfg.generator == "flow_matching":
+            feats: list[Tensor] = []
+
+            def u_fm(z, t, r):
+                u, f = u_fn(z, t, r)
+                feats.extend(f)
+                return u
+            gen_loss = flow_matching_loss(u_fm, actions, self.loss_cfg)
+            info = {"fm_loss": gen_loss.detach().mean()}
+        else:
+            out = meanflow_loss(u_fn, actions, self.loss_cfg, has_aux=True)
+            gen_loss, feats = out.loss, out.aux
+            info = {"meanflow_loss": gen_loss.detach().mean(), "meanflow_mse": out.mse, "fm_loss": out.fm_mse}
+
+        if cfg.dispersive_variant == "none":
+            disp = torch.zeros((), device=actions.device)
+        else:
+            targets = [cond] if capture is None else feats
+            disp = torch.stack([
+                dispersive_loss(
+                    f, cfg.dispersive_variant, tau=cfg.dispersive_tau, margin=cfg.dispersive_margin, normalize=True
+                )
+                for f in targets
+            ]).mean()
+        info["dispersive_loss"] = disp.detach()
+        # The dispersive term is a batch statistic; spreading it over samples keeps mean(loss) exact.
+        return gen_loss + cfg.dispersive_weight * disp, info
+
+
+class DMPOPolicy(PreTrainedPolicy):
+    """Dispersive MeanFlow policy: one network evaluation per action chunk.
+
+    Select actions with :meth:`select_action` (receding horizon over an action queue) or whole
+    chunks with :meth:`predict_action_chunk`; train with ``lerobot-train --policy.type=dmpo``.
+    """
+
+    config_class = DMPOConfig
+    name = "dmpo"
+
+    def __init__(self, config: DMPOConfig, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.model = DMPOModel(config)
+        self.ema_model = copy.deepcopy(self.model).requires_grad_(False) if config.use_ema else None
+        self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
+        self._queues: dict[str, deque] = {}
+        self.reset()
+
+    # -- LeRobot API -------------------------------------------------------------------------
+    def get_optim_params(self):
+        return self.model.parameters()
+
+    @property
+    def inference_model(self) -> DMPOModel:
+        """The weights used to act: the EMA copy when enabled."""
+        return self.ema_model if self.ema_model is not None else self.model
+
+    def reset(self) -> None:
+        """Clear observation and action queues; call on every ``env.reset()``."""
+        self._queues = {k: deque(maxlen=self.config.n_obs_steps) for k in self.model.input_keys}
+        self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
+
+    @torch.no_grad()
+    def update(self) -> None:
+        """EMA step, called by ``lerobot-train`` after every optimiser step."""
+        if self.ema_model is None:
+            return
+        n = int(self.ema_updates.item())
+        decay = min(self.config.ema_decay, (1 + n) / (self.config.ema_warmup + n))
+        for p_ema, p in zip(self.ema_model.parameters(), self.model.parameters(), strict=True):
+            p_ema.lerp_(p.detach(), 1.0 - decay)
+        self.ema_updates += 1
+
+    @torch.no_grad()
+    def sync_ema_from_model(self) -> None:
+        """Make the EMA copy equal to the trained weights (after RL fine-tuning)."""
+        if self.ema_model is not None:
+            self.ema_model.load_state_dict(self.model.state_dict())
+
+    def prepare_observation(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Pick the policy's inputs, add a time axis where missing, and reject non-finite values."""
+        obs = {}
+        for key in self.model.input_keys:
+            if key not in batch:
+                raise KeyError(f"dmpo expects input `{key}` but the batch has keys {sorted(batch)}")
+            x = batch[key]
+            base_ndim = 4 if key in self.config.image_features else 2
+            if x.ndim == base_ndim:
+                x = x.unsqueeze(1)
+            elif x.ndim != base_ndim + 1:
+                raise ValueError(f"`{key}` must have {base_ndim} or {base_ndim + 1} dims, got shape {tuple(x.shape)}")
+            _check_finite(key, x)
+            obs[key] = x
+        return obs
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """Normalised action chunk ``(B, horizon, action_dim)``.
+
+        Uses the observation queues when ``select_action`` has filled them, else the batch itself
+        (whose inputs may or may not carry the ``n_obs_steps`` axis).
+        """
+        if all(len(self._queues[k]) > 0 for k in self.model.input_keys) and self.model.input_keys:
+            obs = {k: torch.stack(list(self._queues[k]), dim=1) for k in self.model.input_keys}
+        else:
+            obs = self.prepare_observation(batch)
+        return self.inference_model.generate_actions(obs, noise=noise)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """One action ``(B, action_dim)``; re-plans a chunk every ``n_action_steps`` calls."""
+        for key in self.model.input_keys:
+            if key not in batch:
+                raise KeyError(f"dmpo expects input `{key}` but the observation has keys {sorted(batch)}")
+            _check_finite(key, batch[key])
+        self._queues = populate_queues(self._queues, {k: batch[k] for k in self.model.input_keys})
+        if len(self._queues[ACTION]) == 0:
+            chunk = self.predict_action_chunk(batch, noise=noise)
+            start = self.config.n_obs_steps - 1
+            self._queues[ACTION].extend(chunk[:, start : start + self.config.n_action_steps].transpose(0, 1))
+        return self._queues[ACTION].popleft()
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict[str, float]]:
+        """BC training loss. ``reduction="none"`` returns the per-sample loss ``(B,)``."""
+        if ACTION not in batch:
+            raise KeyError(f"dmpo training needs `{ACTION}` in the batch; got keys {sorted(batch)}")
+        actions = batch[ACTION]
+        expected = (self.config.horizon, self.model.action_dim)
+        if actions.ndim != 3 or tuple(actions.shape[1:]) != expected:
+            raise ValueError(
+                f"`{ACTION}` must have shape (B, horizon={expected[0]}, action_dim={expected[1]}), "
+                f"got {tuple(actions.shape)}"
+            )
+        _check_finite(ACTION, actions)
+        obs = self.prepare_observation(batch)
+        loss, info = self.model.compute_loss({**obs, ACTION: actions})
+        logs = {k: float(v) for k, v in info.items()}
+        if reduction == "none":
+            return loss, logs
+        if reduction != "mean":
+            raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}")
+        return loss.mean(), logs
+
+
+def _check_finite(key: str, x: Tensor) -> None:
+    if x.is_floating_point() and not torch.isfinite(x).all():
+        bad = (~torch.isfinite(x)).sum().item()
+        raise ValueError(f"`{key}` contains {bad} NaN/inf values; check the dataset or the environment observation")

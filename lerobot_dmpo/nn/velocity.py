@@ -1,0 +1,127 @@
+"""Average-velocity networks ``u(z, t, r | obs)`` and the small nets used around them."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+
+class SinusoidalEmbedding(nn.Module):
+    """``(B,)`` scalars in ``[0, 1]`` -> ``(B, dim)`` sin/cos features, frequencies ``1..max_freq``.
+
+    The MeanFlow target contains ``du/dt``, which a high-frequency embedding (the DiT-style
+    ``max_freq = 1000``) inflates by the same factor and turns into target noise; with short CPU
+    training budgets low frequencies give a far cleaner one-step sampler.
+    """
+
+    def __init__(self, dim: int, max_freq: float = 10.0):
+        super().__init__()
+        if dim % 2:
+            raise ValueError(f"embedding dim must be even, got {dim}")
+        half = dim // 2
+        freqs = torch.exp(math.log(max_freq) * torch.arange(half) / max(half - 1, 1))
+        self.register_buffer("freqs", freqs, persistent=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        angles = x[:, None] * self.freqs.to(x.dtype)[None, :]
+        return torch.cat([angles.sin(), angles.cos()], dim=-1)
+
+
+class ResidualBlock(nn.Module):
+    """Pre-norm MLP block with FiLM (scale/shift) conditioning: ``x + W2 act(W1 film(LN(x)))``."""
+
+    def __init__(self, dim: int, cond_dim: int, dropout: float = 0.0):
+        super().__init__()
+        self.norm = nn.LayerNorm(dim, elementwise_affine=False)
+        self.film = nn.Linear(cond_dim, 2 * dim)
+        self.mlp = nn.Sequential(nn.Linear(dim, 2 * dim), nn.Mish(), nn.Dropout(dropout), nn.Linear(2 * dim, dim))
+        nn.init.zeros_(self.film.weight)
+        nn.init.zeros_(self.film.bias)
+
+    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
+        scale, shift = self.film(cond).chunk(2, dim=-1)
+        return x + self.mlp(self.norm(x) * (1 + scale) + shift)
+
+
+class ResidualMLPVelocity(nn.Module):
+    """Average-velocity network for action chunks.
+
+    ``forward(z, t, r, cond)``: ``z`` ``(B, horizon, action_dim)``, ``t`` and ``r`` ``(B,)``,
+    ``cond`` ``(B, cond_dim)`` (the observation embedding) -> ``u`` ``(B, horizon, action_dim)``.
+    Time enters as embeddings of ``t`` and ``h = t - r`` (``h = 0``: instantaneous velocity).
+    The residual blocks are exposed as ``self.blocks`` so the dispersive loss can hook them.
+    """
+
+    def __init__(
+        self,
+        horizon: int,
+        action_dim: int,
+        cond_dim: int,
+        hidden_dim: int = 256,
+        num_blocks: int = 3,
+        time_embed_dim: int = 64,
+        dropout: float = 0.0,
+    ):
+        super().__init__()
+        self.horizon, self.action_dim = horizon, action_dim
+        self.t_embed = SinusoidalEmbedding(time_embed_dim)
+        self.h_embed = SinusoidalEmbedding(time_embed_dim)
+        film_dim = hidden_dim
+        self.cond_mlp = nn.Sequential(
+            nn.Linear(2 * time_embed_dim + cond_dim, film_dim), nn.Mish(), nn.Linear(film_dim, film_dim)
+        )
+        self.in_proj = nn.Linear(horizon * action_dim + film_dim, hidden_dim)
+        self.blocks = nn.ModuleList([ResidualBlock(hidden_dim, film_dim, dropout) for _ in range(num_blocks)])
+        self.out_norm = nn.LayerNorm(hidden_dim)
+        self.out_proj = nn.Linear(hidden_dim, horizon * action_dim)
+
+    def forward(self, z: Tensor, t: Tensor, r: Tensor, cond: Tensor) -> Tensor:
+        c = self.cond_mlp(torch.cat([self.t_embed(t), self.h_embed(t - r), cond], dim=-1))
+        x = self.in_proj(torch.cat([z.flatten(1), c], dim=-1))
+        for block in self.blocks:
+            x = block(x, c)
+        return self.out_proj(self.out_norm(x)).view(z.shape[0], self.horizon, self.action_dim)
+
+
+def select_blocks(blocks: nn.ModuleList, which: str) -> list[nn.Module]:
+    """Residual blocks named by a dispersive-layer choice: ``early`` / ``mid`` / ``late`` / ``all``."""
+    if which == "early":
+        return [blocks[0]]
+    if which == "mid":
+        return [blocks[len(blocks) // 2]]
+    if which == "late":
+        return [blocks[-1]]
+    if which == "all":
+        return list(blocks)
+    raise ValueError(f"dispersive layer {which!r} is unknown; choose early, mid, late or all")
+
+
+class ExplorationStd(nn.Module):
+    """Learned exploration std ``sigma(z, obs, t)`` bounded in ``[sigma_min, sigma_max]``.
+
+    ``forward(z, cond, t)``: ``z`` ``(B, horizon, action_dim)`` (the current chain state; the initial
+    noise for one step), ``cond`` ``(B, cond_dim)``, ``t`` ``(B,)`` -> std ``(B, horizon, action_dim)``.
+    Initialised at the middle of the range in log space.
+    """
+
+    def __init__(
+        self, horizon: int, action_dim: int, cond_dim: int, sigma_min: float, sigma_max: float,
+        hidden_dim: int = 128, time_embed_dim: int = 32,
+    ):
+        super().__init__()
+        self.horizon, self.action_dim = horizon, action_dim
+        self.log_min, self.log_max = math.log(sigma_min), math.log(sigma_max)
+        self.t_embed = SinusoidalEmbedding(time_embed_dim)
+        self.net = nn.Sequential(
+            nn.Linear(horizon * action_dim + cond_dim + time_embed_dim, hidden_dim), nn.Mish(),
+            nn.Linear(hidden_dim, horizon * action_dim),
+        )
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, z: Tensor, cond: Tensor, t: Tensor) -> Tensor:
+        raw = self.net(torch.cat([z.flatten(1), cond, self.t_embed(t)], dim=-1))
+        frac = torch.sigmoid(raw).view(z.shape[0], self.horizon, self.action_dim)
+        return torch.exp(self.log_min + (self.log_max - self.log_min) * frac)

@@ -1,0 +1,174 @@
+"""The ``dmpo`` LeRobot policy in-process: config validation, bad input, shapes, hooks, save/load."""
+
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from lerobot_dmpo.configuration_dmpo import DMPOConfig
+from lerobot_dmpo.modeling_dmpo import DMPOPolicy
+from lerobot_dmpo.nn.encoders import random_shift
+
+STATE = {"observation.state": PolicyFeature(FeatureType.STATE, (6,))}
+CAM = {"observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 32, 32))}
+ACT = {"action": PolicyFeature(FeatureType.ACTION, (2,))}
+
+
+def _cfg(inputs=None, **kw):
+    kw.setdefault("hidden_dim", 32)
+    kw.setdefault("num_blocks", 2)
+    return DMPOConfig(input_features=dict(inputs or STATE), output_features=dict(ACT), device="cpu", **kw)
+
+
+def _batch(cfg, b=8, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    out = {"action": torch.rand(b, cfg.horizon, 2, generator=g) * 2 - 1}
+    for k, ft in cfg.input_features.items():
+        out[k] = torch.rand(b, cfg.n_obs_steps, *ft.shape, generator=g)
+    return out
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("dispersive_variant", "triplet"), ("dispersive_layer", "penultimate"), ("time_sampler", "beta"),
+     ("target_method", "autograd"), ("generator", "ddpm"), ("n_action_steps", 20), ("horizon", 0),
+     ("flow_ratio", 2.0), ("exploration_sigma_min", 1.0), ("ema_decay", 1.0)],
+)
+def test_config_rejects_bad_values_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        _cfg(**{field: value})
+
+
+def test_missing_action_feature_is_named():
+    cfg = DMPOConfig(input_features=dict(STATE), output_features={}, device="cpu")
+    with pytest.raises(ValueError, match="action"):
+        DMPOPolicy(cfg)
+
+
+def test_no_usable_input_is_named():
+    cfg = DMPOConfig(input_features={}, output_features=dict(ACT), device="cpu")
+    with pytest.raises(ValueError, match="observation.state"):
+        DMPOPolicy(cfg)
+
+
+def test_image_size_the_vit_cannot_patch():
+    cfg = _cfg({**STATE, "observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 30, 32))})
+    with pytest.raises(ValueError, match="vit_patch_size"):
+        DMPOPolicy(cfg)
+
+
+@pytest.mark.parametrize("key", ["observation.state", "action"])
+def test_nan_in_batch_names_the_key(key):
+    policy = DMPOPolicy(_cfg())
+    batch = _batch(policy.config)
+    batch[key][0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match=key):
+        policy(batch)
+
+
+def test_missing_input_and_wrong_action_shape_are_named():
+    policy = DMPOPolicy(_cfg())
+    batch = _batch(policy.config)
+    with pytest.raises(ValueError, match=r"action.*horizon=8"):
+        policy({**batch, "action": batch["action"][:, :3]})
+    with pytest.raises(KeyError, match="observation.state"):
+        policy({"action": batch["action"]})
+    policy.eval()
+    with pytest.raises(ValueError, match="observation.state"):
+        policy.select_action({"observation.state": torch.full((1, 6), float("inf"))})
+
+
+@pytest.mark.parametrize("inputs", [STATE, {**STATE, **CAM}], ids=["state", "state+camera"])
+@pytest.mark.parametrize("layer", ["obs_embedding", "early", "all"])
+def test_forward_backward_and_logged_losses(inputs, layer):
+    policy = DMPOPolicy(_cfg(inputs, dispersive_layer=layer))
+    loss, logs = policy(_batch(policy.config))
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    assert {"meanflow_loss", "dispersive_loss", "fm_loss"} <= set(logs)
+    assert all(isinstance(v, float) for v in logs.values())
+    loss.backward()
+    grads = [p.grad for p in policy.model.velocity.parameters()]
+    assert all(g is not None for g in grads)
+    assert policy.model.exploration_std.net[0].weight.grad is None  # RL-only head untouched by BC
+    per_sample, _ = policy(_batch(policy.config), reduction="none")
+    assert per_sample.shape == (8,)
+
+
+def test_dispersive_hooks_are_free_at_inference():
+    policy = DMPOPolicy(_cfg(dispersive_layer="all")).eval()
+    blocks = policy.inference_model.velocity.blocks
+    policy.select_action({"observation.state": torch.rand(2, 6)})
+    assert all(len(b._forward_hooks) == 0 for b in blocks)
+
+
+def test_dispersive_weight_zero_equals_variant_none():
+    torch.manual_seed(0)
+    p1 = DMPOPolicy(_cfg(dispersive_weight=0.0))
+    p2 = DMPOPolicy(_cfg(dispersive_variant="none"))
+    p2.load_state_dict(p1.state_dict())
+    batch = _batch(p1.config)
+    torch.manual_seed(1)
+    l1, _ = p1(batch)
+    torch.manual_seed(1)
+    l2, _ = p2(batch)
+    torch.testing.assert_close(l1, l2)
+
+
+def test_select_action_receding_horizon_and_chunk_shapes():
+    policy = DMPOPolicy(_cfg(horizon=8, n_action_steps=4)).eval()
+    obs = {"observation.state": torch.rand(3, 6)}
+    chunk = policy.predict_action_chunk(obs, noise=torch.zeros(3, 8, 2))
+    assert chunk.shape == (3, 8, 2) and chunk.abs().max() <= 1.0
+    policy.reset()
+    acts = [policy.select_action(obs, noise=torch.zeros(3, 8, 2)) for _ in range(4)]
+    assert len(policy._queues["action"]) == 0
+    torch.testing.assert_close(torch.stack(acts, 1), chunk[:, :4])
+
+
+def test_ema_update_moves_towards_weights_and_sync():
+    policy = DMPOPolicy(_cfg(ema_decay=0.9, ema_warmup=1))
+    w = policy.model.velocity.out_proj.weight
+    with torch.no_grad():
+        w.add_(1.0)
+    before = policy.ema_model.velocity.out_proj.weight.clone()
+    policy.update()  # decay = min(0.9, 1 / 1) = 0.9
+    torch.testing.assert_close(policy.ema_model.velocity.out_proj.weight, 0.9 * before + 0.1 * w.detach())
+    policy.sync_ema_from_model()
+    torch.testing.assert_close(policy.ema_model.velocity.out_proj.weight, w.detach(), rtol=0, atol=0)
+
+
+def test_random_shift_is_a_translation():
+    img = torch.arange(2 * 3 * 8 * 8, dtype=torch.float32).reshape(2, 3, 8, 8)
+    out = random_shift(img, pad=2, generator=torch.Generator().manual_seed(0))
+    assert out.shape == img.shape
+    assert torch.equal(random_shift(img, pad=0), img)
+    # each output is a crop of the replicate-padded input: some window of it must match exactly
+    padded = torch.nn.functional.pad(img, (2, 2, 2, 2), mode="replicate")
+    for i in range(2):
+        assert any(torch.equal(out[i], padded[i, :, y:y + 8, x:x + 8]) for y in range(5) for x in range(5))
+
+
+def test_save_load_round_trip_is_exact(tmp_path):
+    torch.manual_seed(0)
+    policy = DMPOPolicy(_cfg({**STATE, **CAM}))
+    policy.update()
+    policy.save_pretrained(tmp_path)
+    loaded = DMPOPolicy.from_pretrained(tmp_path)
+    sd1, sd2 = policy.state_dict(), loaded.state_dict()
+    assert sd1.keys() == sd2.keys()
+    for k in sd1:
+        assert torch.equal(sd1[k], sd2[k]), k
+    obs = {"observation.state": torch.rand(2, 6), "observation.images.top": torch.rand(2, 3, 32, 32)}
+    noise = torch.randn(2, 8, 2, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(
+        policy.eval().predict_action_chunk(obs, noise=noise), loaded.eval().predict_action_chunk(obs, noise=noise),
+        rtol=0, atol=0,
+    )
+
+
+def test_corrupted_checkpoint_raises(tmp_path):
+    policy = DMPOPolicy(_cfg())
+    policy.save_pretrained(tmp_path)
+    weights = tmp_path / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
+    with pytest.raises(Exception, match="(?i)safetensor|header|deserializ|incomplete|invalid"):
+        DMPOPolicy.from_pretrained(tmp_path)
