@@ -1,15 +1,17 @@
 #!/usr/bin/env bash
 # System packages the simulators need on a headless CPU machine (DESIGN.md §6):
 #  - a Vulkan driver SAPIEN accepts (ManiSkill3 on CPU): Mesa >= 25 lavapipe, from bookworm-backports on Debian 12;
-#  - EGL + Mesa DRI for MuJoCo offscreen rendering (gymnasium-robotics images and videos).
+#  - EGL + Mesa DRI for MuJoCo offscreen rendering (gymnasium-robotics images and videos);
+#  - FFmpeg shared libraries, which torchcodec (LeRobot's video decoder) loads at import.
 # Idempotent and quick when everything is present. Does nothing (with a note) when not root or not Debian.
 set -euo pipefail
 
+PKGS="mesa-vulkan-drivers libvulkan1 libegl1 libegl-mesa0 libgl1-mesa-dri ffmpeg"
 mesa_major() { dpkg-query -W -f='${Version}' mesa-vulkan-drivers 2>/dev/null | sed -E 's/^([0-9]+:)?([0-9]+).*/\2/'; }
 have_all() {
   local m; m=$(mesa_major)
   [ -n "$m" ] && [ "$m" -ge 25 ] || return 1
-  for p in libvulkan1 libegl1 libegl-mesa0 libgl1-mesa-dri; do
+  for p in $PKGS; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || return 1
   done
 }
@@ -19,11 +21,11 @@ if ! command -v dpkg-query >/dev/null 2>&1 || [ ! -f /etc/debian_version ]; then
   exit 0
 fi
 if have_all; then
-  echo "[system-deps] Vulkan (Mesa $(mesa_major)) and EGL present"
+  echo "[system-deps] Vulkan (Mesa $(mesa_major)), EGL and FFmpeg present"
   exit 0
 fi
 if [ "$(id -u)" != 0 ]; then
-  echo "[system-deps] not root: run 'sudo $0' once (needs mesa-vulkan-drivers >= 25, libegl1, libgl1-mesa-dri)" >&2
+  echo "[system-deps] not root: run 'sudo $0' once (needs: $PKGS, Mesa >= 25)" >&2
   exit 0
 fi
 
@@ -43,5 +45,6 @@ if [ "$codename" = "bookworm" ]; then
   target=(-t bookworm-backports)
 fi
 apt-get update -qq
-apt-get install -y -qq "${target[@]}" mesa-vulkan-drivers libvulkan1 libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null
-echo "[system-deps] installed Vulkan (Mesa $(mesa_major)) and EGL"
+# shellcheck disable=SC2086
+apt-get install -y -qq "${target[@]}" $PKGS >/dev/null
+echo "[system-deps] installed Vulkan (Mesa $(mesa_major)), EGL and FFmpeg"

@@ -1,0 +1,318 @@
+"""LeRobot ``EnvConfig``\\ s for the package's tasks: ``--env.type=maniskill`` and ``--env.type=gymnasium_robotics``.
+
+Importing :mod:`lerobot_dmpo` registers them, so with this package installed::
+
+    lerobot-eval --policy.path=CKPT --env.type=maniskill --env.task=PickCube-v1 --eval.n_episodes=50
+    lerobot-eval --policy.path=CKPT --env.type=gymnasium_robotics --env.task=FetchPickAndPlace-v4
+
+Observation keys are the ones ``dmpo-record`` writes: the env's ``agent_pos`` becomes
+``observation.state`` and ``pixels/<camera>`` becomes ``observation.images.<camera>`` (LeRobot's
+``preprocess_observation``), so a policy trained on recorded data evaluates as is, provided the
+env is built like the data was recorded (same ``--env.obs_type`` and ``--env.image_size``).
+
+Feature check: LeRobot only compares camera *names* between a policy and an env. These configs
+compare every input and output feature (key and shape) against the policy being evaluated and raise
+a :class:`FeatureMismatchError` that names the key, both shapes and the flag to change, before any
+env is built or weight is loaded. There is no LeRobot hook that hands the policy to an env config,
+so :meth:`TaskEnvConfig.create_envs` and :meth:`TaskEnvConfig.get_env_processors` look for the
+pipeline that owns this env config on the call stack (``lerobot-eval``'s and ``lerobot-train``'s
+``cfg`` whose ``cfg.env`` *is* this object, or ``make_env_pre_post_processors(env_cfg, policy_cfg)``);
+other callers can run :meth:`TaskEnvConfig.check_policy_features` themselves.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any, ClassVar
+
+import gymnasium as gym
+from lerobot.configs import FeatureType, PolicyFeature, PreTrainedConfig
+from lerobot.envs.configs import EnvConfig
+from lerobot.envs.utils import FreezeAfterEpisodeEnd, env_to_policy_features
+from lerobot.processor import PolicyProcessorPipeline
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+from .tasks import OBS_TYPES, TASKS, TaskSpec, get_task, list_tasks
+
+logger = logging.getLogger(__name__)
+
+
+class FeatureMismatchError(ValueError):
+    """A policy's input/output features do not match what the environment provides."""
+
+
+@dataclass
+class TaskEnvConfig(EnvConfig):
+    """Common part of the ``maniskill`` and ``gymnasium_robotics`` env configs.
+
+    Args:
+        task: task name, one of the suite's tasks (``dmpo-record --list-tasks``).
+        fps: control frequency; ``None`` = the task's (it is the simulator's, changing it has no effect
+            on the dynamics, only on what LeRobot reports).
+        episode_length: time limit of one evaluation episode; ``None`` = the task's default.
+        obs_type: ``"state"`` (``observation.state``) or ``"pixels_agent_pos"`` (adds
+            ``observation.images.<camera>`` for every camera of the task).
+        image_size: side of the square camera images (``pixels_agent_pos``); must match the data the
+            policy was trained on.
+        render_mode: ``"rgb_array"`` lets ``lerobot-eval`` save videos (``null`` turns rendering off,
+            then ``render()`` returns small black frames so ``lerobot-eval``'s video writer still works).
+        render_size: side of the rendered video frames.
+    """
+
+    suite: ClassVar[str] = ""
+
+    task: str | None = None
+    fps: int | None = None
+    episode_length: int | None = None
+    obs_type: str = "state"
+    image_size: int = 64
+    render_mode: str | None = "rgb_array"
+    render_size: int = 256
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.task is None:
+            raise ValueError(f"--env.task is required for --env.type={self.suite}; known tasks: "
+                             f"{', '.join(list_tasks(self.suite))}")
+        spec = get_task(self.task, suite=self.suite)  # unknown task: error listing the suite's tasks
+        if self.obs_type not in OBS_TYPES:
+            raise ValueError(f"--env.obs_type={self.obs_type!r} is not supported; choose one of {list(OBS_TYPES)}")
+        if self.obs_type == "pixels_agent_pos" and not spec.cameras:
+            raise ValueError(f"task {spec.name} has no cameras; use --env.obs_type=state")
+        if int(self.image_size) <= 0 or int(self.render_size) <= 0:
+            raise ValueError(f"--env.image_size and --env.render_size must be positive, got "
+                             f"{self.image_size} and {self.render_size}")
+        if self.render_mode not in (None, "rgb_array"):
+            raise ValueError(f"--env.render_mode={self.render_mode!r} is not supported; use rgb_array or null")
+        if self.episode_length is not None and int(self.episode_length) < 1:
+            raise ValueError(f"--env.episode_length must be >= 1 (or null for the task's {spec.max_episode_steps})")
+        if self.fps is None:
+            self.fps = spec.fps
+        elif self.fps != spec.fps:
+            logger.warning("--env.fps=%s differs from %s's control frequency %s Hz; the simulator runs at "
+                           "%s Hz regardless", self.fps, spec.name, spec.fps, spec.fps)
+        self.features = self._task_features(spec)
+        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE}
+        self.features_map.update({f"pixels/{cam}": f"{OBS_IMAGES}.{cam}" for cam in spec.cameras})
+
+    # ------------------------------------------------------------------ features
+    @property
+    def spec(self) -> TaskSpec:
+        return get_task(self.task, suite=self.suite)
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        """Cameras this env returns (empty with ``obs_type="state"``)."""
+        return self.spec.cameras if self.obs_type == "pixels_agent_pos" else ()
+
+    def _task_features(self, spec: TaskSpec) -> dict[str, PolicyFeature]:
+        feats = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(spec.action_dim,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(spec.state_dim,)),
+        }
+        if self.obs_type == "pixels_agent_pos":
+            for cam in spec.cameras:
+                feats[f"pixels/{cam}"] = PolicyFeature(
+                    type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)
+                )
+        return feats
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "obs_type": self.obs_type,
+            "image_size": self.image_size,
+            "render_mode": self.render_mode,
+            "max_episode_steps": self.episode_length,
+            "render_size": self.render_size,
+        }
+
+    # ------------------------------------------------------------------ envs
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        """``{suite: {0: VectorEnv}}`` of ``n_envs`` task envs (autoreset mode ``SAME_STEP``)."""
+        self._check_owning_policy()
+        if n_envs < 1:
+            raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+        fns = [partial(_build_env, self.task, self.gym_kwargs) for _ in range(n_envs)]
+        if use_async_envs and n_envs > 1:
+            vec = gym.vector.AsyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+                                            context="forkserver")
+        else:
+            vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        try:
+            self._check_spaces(vec)
+        except Exception:
+            vec.close()
+            raise
+        return {self.type: {0: vec}}
+
+    def _check_spaces(self, vec: gym.vector.VectorEnv) -> None:
+        """The built env must give exactly the declared features (guards TaskSpec / env drift)."""
+        space = vec.single_observation_space
+        got = {"agent_pos": tuple(space["agent_pos"].shape), ACTION: tuple(vec.single_action_space.shape)}
+        if "pixels" in space.spaces:
+            got.update({f"pixels/{c}": tuple(s.shape) for c, s in space["pixels"].spaces.items()})
+        declared = {k: tuple(ft.shape) for k, ft in self.features.items()}
+        if got != declared:
+            raise RuntimeError(f"{self.type}:{self.task} env spaces {got} differ from its declared features "
+                               f"{declared} (TaskSpec out of date?)")
+
+    def get_env_processors(self):
+        """Identity pipelines (the envs already speak LeRobot's conventions), after the feature check."""
+        self._check_owning_policy()
+        return PolicyProcessorPipeline(steps=[]), PolicyProcessorPipeline(steps=[])
+
+    # ------------------------------------------------------------------ policy / env feature check
+    def check_policy_features(self, policy_cfg: PreTrainedConfig, rename_map: dict[str, str] | None = None) -> None:
+        """Raise :class:`FeatureMismatchError` if ``policy_cfg`` cannot run on this env as configured.
+
+        Every policy input must be provided with the same shape (after ``rename_map``, LeRobot's
+        ``--rename_map``, env key -> policy key) and the action shapes must agree. Cameras the env
+        renders but the policy ignores only cost time (a warning).
+        """
+        inputs = dict(policy_cfg.input_features or {})
+        outputs = dict(policy_cfg.output_features or {})
+        if not inputs and not outputs:
+            return  # a policy built from scratch takes its features from the env
+        rename_map = rename_map or {}
+        provided = {rename_map.get(k, k): ft for k, ft in env_to_policy_features(self).items()}
+        where = f"--env.type={self.type} --env.task={self.task} (obs_type={self.obs_type!r})"
+        spec = self.spec
+        problems: list[str] = []
+        for key, ft in {**inputs, **outputs}.items():
+            want = tuple(ft.shape)
+            got_ft = provided.get(key)
+            if got_ft is None:
+                problems.append(f"`{key}`: the policy expects shape {want}, the env does not provide it. "
+                                f"{self._missing_hint(key, ft, spec, policy_cfg)}")
+            elif tuple(got_ft.shape) != want:
+                problems.append(f"`{key}`: the policy expects shape {want}, the env gives {tuple(got_ft.shape)}. "
+                                f"{self._shape_hint(ft, tuple(got_ft.shape), spec, policy_cfg)}")
+        if problems:
+            path = getattr(policy_cfg, "pretrained_path", None)
+            who = f"policy {path}" if path else f"the {getattr(policy_cfg, 'type', '')} policy"
+            raise FeatureMismatchError(
+                f"{who} does not match the environment {where}:\n  - " + "\n  - ".join(problems)
+            )
+        unused = sorted(k for k, ft in provided.items() if ft.type is FeatureType.VISUAL and k not in inputs)
+        if unused:
+            logger.warning("the env renders %s but the policy does not use them; --env.obs_type=state is faster",
+                           unused)
+
+    def _missing_hint(self, key: str, ft: PolicyFeature, spec: TaskSpec, policy_cfg: PreTrainedConfig) -> str:
+        if ft.type is FeatureType.VISUAL and key.startswith(f"{OBS_IMAGES}."):
+            cam = key[len(OBS_IMAGES) + 1:]
+            size = ft.shape[-1] if len(ft.shape) == 3 and ft.shape[-1] == ft.shape[-2] else None
+            if cam in spec.cameras and self.obs_type != "pixels_agent_pos":
+                return ("Evaluate with camera images: --env.obs_type=pixels_agent_pos"
+                        + (f" --env.image_size={size}" if size else "") + ".")
+            first = spec.cameras[0] if spec.cameras else "CAMERA"
+            return (f"{spec.name} has cameras {list(spec.cameras)}, none named `{cam}`: the policy was trained "
+                    f"on another task{_fitting_tasks(policy_cfg)}; or feed it one of these cameras with "
+                    f"--rename_map='{{\"{OBS_IMAGES}.{first}\": \"{key}\"}}'.")
+        return (f"This env provides {sorted(env_to_policy_features(self))}: evaluate the policy on the task it "
+                f"was trained on{_fitting_tasks(policy_cfg)}, or retrain it on data of {spec.name} "
+                f"(dmpo-record --task {spec.name}).")
+
+    def _shape_hint(self, ft: PolicyFeature, got: tuple, spec: TaskSpec, policy_cfg: PreTrainedConfig) -> str:
+        want = tuple(ft.shape)
+        if ft.type is FeatureType.VISUAL and len(want) == 3 and len(got) == 3 and want[0] == got[0]:
+            if want[1] == want[2]:
+                return f"Evaluate with --env.image_size={want[1]} (the image size of the policy's training data)."
+            return f"The policy expects non-square {want[1]}x{want[2]} images; these envs render square ones."
+        return (f"The policy was trained on a different task or state layout: evaluate it on its own task"
+                f"{_fitting_tasks(policy_cfg)}, or retrain it on data recorded from {spec.name} "
+                f"(dmpo-record --task {spec.name}).")
+
+    def _check_owning_policy(self) -> None:
+        policy_cfg, rename_map = _find_owning_pipeline(self)
+        if policy_cfg is not None:
+            self.check_policy_features(policy_cfg, rename_map)
+
+
+def _fitting_tasks(policy_cfg: PreTrainedConfig) -> str:
+    """`` (tasks whose state/action sizes fit: ...)`` for an error message, or ``""``."""
+    state = (policy_cfg.input_features or {}).get(OBS_STATE)
+    action = (policy_cfg.output_features or {}).get(ACTION)
+    list_tasks()  # loads every suite into TASKS
+    fits = sorted(
+        (s for s in TASKS.values()
+         if (state is None or (s.state_dim,) == tuple(state.shape))
+         and (action is None or (s.action_dim,) == tuple(action.shape))),
+        key=lambda s: s.name,
+    )
+    if not fits or (state is None and action is None):
+        return ""
+    return " (tasks whose state/action sizes fit: " + "; ".join(
+        f"--env.type={s.suite} --env.task={s.name}" for s in fits) + ")"
+
+
+def _build_env(task: str, kwargs: dict[str, Any]) -> gym.Env:
+    """Module-level (picklable) factory of one sub-env, for Sync and Async vector envs."""
+    # FreezeAfterEpisodeEnd: a finished sub-env replays its terminal step instead of simulating
+    # (and auto-resetting) while the other sub-envs of the batch finish their episodes.
+    env: gym.Env = FreezeAfterEpisodeEnd(get_task(task).make_env(**kwargs))
+    if kwargs.get("render_mode") is None:
+        env = _BlackRender(env)
+    return env
+
+
+class _BlackRender(gym.Wrapper):
+    """``render()`` -> a tiny black frame, for ``render_mode=None`` (lerobot-eval always renders)."""
+
+    def render(self):
+        import numpy as np  # noqa: PLC0415
+
+        return np.zeros((16, 16, 3), dtype=np.uint8)
+
+
+def _find_owning_pipeline(env_cfg: EnvConfig, max_depth: int = 16) -> tuple[PreTrainedConfig | None, dict | None]:
+    """``(policy_cfg, rename_map)`` of the LeRobot pipeline using ``env_cfg``, found on the call stack.
+
+    Matches a frame whose local ``cfg`` has ``cfg.env is env_cfg`` (``lerobot-eval``'s
+    ``EvalPipelineConfig``, ``lerobot-train``'s ``TrainPipelineConfig``), or a call
+    ``make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=...)``. Identity (``is``) checks only,
+    so an unrelated config on the stack is never picked up.
+    """
+    frame = sys._getframe(1)
+    policy_cfg = rename_map = None
+    try:
+        for _ in range(max_depth):
+            if frame is None:
+                break
+            loc = frame.f_locals
+            if policy_cfg is None and loc.get("env_cfg") is env_cfg and isinstance(loc.get("policy_cfg"),
+                                                                                    PreTrainedConfig):
+                policy_cfg = loc["policy_cfg"]
+            cfg = loc.get("cfg")
+            if cfg is not None and cfg is not env_cfg and getattr(cfg, "env", None) is env_cfg:
+                if policy_cfg is None and isinstance(getattr(cfg, "policy", None), PreTrainedConfig):
+                    policy_cfg = cfg.policy
+                rename_map = getattr(cfg, "rename_map", None)
+                break
+            frame = frame.f_back
+    finally:
+        del frame
+    return policy_cfg, rename_map
+
+
+@EnvConfig.register_subclass("maniskill")
+@dataclass
+class ManiSkillEnvConfig(TaskEnvConfig):
+    """ManiSkill3 tasks on CPU (``PickCube-v1``, ``StackCube-v1``, ``PegInsertionSide-v1``)."""
+
+    suite: ClassVar[str] = "maniskill"
+    task: str | None = "PickCube-v1"
+
+
+@EnvConfig.register_subclass("gymnasium_robotics")
+@dataclass
+class GymRoboticsEnvConfig(TaskEnvConfig):
+    """gymnasium-robotics Fetch tasks (``FetchPickAndPlace-v4``, ``FetchReach-v4``)."""
+
+    suite: ClassVar[str] = "gymnasium_robotics"
+    task: str | None = "FetchPickAndPlace-v4"

@@ -1,0 +1,418 @@
+"""Record scripted-expert demonstrations of a registered task into a LeRobotDataset v3 (``dmpo-record``).
+
+Each episode ``i`` resets the task env with seed ``seed + i`` and the expert with
+``np.random.default_rng([seed, i])`` (which also draws the strategy unless one is forced), so
+re-running with the same arguments writes the same data.
+
+Dataset layout (keys match what :mod:`lerobot_dmpo.envs.configs` feeds a policy in ``lerobot-eval``):
+
+=============================  ==========  ==================  ===========================================
+feature                        dtype       shape               content
+=============================  ==========  ==================  ===========================================
+``observation.state``          float32     ``(state_dim,)``    env ``agent_pos`` *before* the action
+``observation.images.<cam>``   image       ``(S, S, 3)``       env ``pixels[cam]`` (``obs_type="pixels_agent_pos"``)
+``action``                     float32     ``(action_dim,)``   expert action in ``[-1, 1]``
+``next.reward``                float32     ``(1,)``            reward of the step
+``next.done``                  bool        ``(1,)``            terminated or truncated after the step
+``next.success``               bool        ``(1,)``            ``info["is_success"]`` after the step
+``episode_strategy``           int64       ``(1,)``            index into the expert's ``strategies``
+``task`` (per frame)           string                          ``TaskSpec.description``
+=============================  ==========  ==================  ===========================================
+
+Cameras are stored as ``"image"`` (PNG inside the parquet files) by default: for the small images
+used here that decodes faster on CPU than seeking in MP4 videos; ``use_videos=True`` / ``--video``
+stores MP4 instead. ``meta/dmpo_record.json`` records the arguments, the strategy names, and per
+episode the env seed, strategy, length, success and whether it was kept.
+
+Safety: ``root`` must not exist (never overwritten). Recording goes to a hidden sibling directory
+that is renamed to ``root`` only after ``finalize()`` succeeded, so an interrupted or failed run
+leaves nothing at ``root`` that could load as a truncated dataset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+import uuid
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .tasks import OBS_TYPES, TaskSpec, get_task, list_tasks
+
+SIDECAR_NAME = "dmpo_record.json"  # under <root>/meta/
+
+
+@dataclass
+class EpisodeRecord:
+    """One attempted expert episode."""
+
+    attempt: int  # i: env seed = seed + i, expert rng = default_rng([seed, i])
+    env_seed: int
+    strategy: str
+    success: bool
+    length: int
+    kept: bool
+    episode_index: int | None  # index in the dataset (None when dropped by only_success)
+
+
+@dataclass
+class RecordReport:
+    """What :func:`record_dataset` wrote, and how well the expert did."""
+
+    task: str
+    root: Path
+    repo_id: str
+    n_episodes: int  # attempted
+    n_kept: int
+    n_frames: int  # frames in the dataset (kept episodes)
+    success_rate: float  # expert success rate over all attempted episodes
+    success_rate_per_strategy: dict[str, float | None]  # None: strategy never drawn
+    episodes_per_strategy: dict[str, int]
+    seconds: float  # wall-clock, env creation and finalize included
+    frames_per_second: float  # env steps (kept or not) per second of the episode loop (sim + expert + writing)
+    episodes: list[EpisodeRecord] = field(default_factory=list)
+
+    def summary(self) -> str:
+        per = ", ".join(
+            f"{s}: {rate:.0%} of {self.episodes_per_strategy[s]}" if rate is not None else f"{s}: - of 0"
+            for s, rate in self.success_rate_per_strategy.items()
+        )
+        return (
+            f"{self.task}: expert success {self.success_rate:.1%} over {self.n_episodes} episodes ({per}); "
+            f"kept {self.n_kept} episodes / {self.n_frames} frames in {self.root} "
+            f"({self.seconds:.1f} s, {self.frames_per_second:.0f} frames/s)"
+        )
+
+
+def dataset_features(spec: TaskSpec, obs_type: str = "state", image_size: int = 64, use_videos: bool = False) -> dict:
+    """LeRobotDataset ``features`` written by :func:`record_dataset` for ``spec``."""
+    feats: dict[str, dict[str, Any]] = {
+        "observation.state": {"dtype": "float32", "shape": (spec.state_dim,), "names": None},
+    }
+    if obs_type == "pixels_agent_pos":
+        for cam in spec.cameras:
+            feats[f"observation.images.{cam}"] = {
+                "dtype": "video" if use_videos else "image",
+                "shape": (image_size, image_size, 3),
+                "names": ["height", "width", "channel"],
+            }
+    feats["action"] = {"dtype": "float32", "shape": (spec.action_dim,), "names": None}
+    feats["next.reward"] = {"dtype": "float32", "shape": (1,), "names": None}
+    feats["next.done"] = {"dtype": "bool", "shape": (1,), "names": None}
+    feats["next.success"] = {"dtype": "bool", "shape": (1,), "names": None}
+    feats["episode_strategy"] = {"dtype": "int64", "shape": (1,), "names": None}
+    return feats
+
+
+def _check_args(spec: TaskSpec, obs_type: str, image_size: int, n_episodes: int, strategy: str | None,
+                strategies: tuple[str, ...]) -> None:
+    if obs_type not in OBS_TYPES:
+        raise ValueError(f"obs_type {obs_type!r} is unknown; choose one of {list(OBS_TYPES)}")
+    if obs_type == "pixels_agent_pos" and not spec.cameras:
+        raise ValueError(f"task {spec.name} has no cameras; use obs_type='state'")
+    if int(image_size) <= 0:
+        raise ValueError(f"image_size must be a positive integer, got {image_size}")
+    if int(n_episodes) < 1:
+        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    if strategy is not None and strategy not in strategies:
+        raise ValueError(f"strategy {strategy!r} is unknown for {spec.name}; choose one of {list(strategies)}")
+
+
+def _frame(obs: dict[str, Any], action: np.ndarray, reward: float, done: bool, success: bool,
+           strategy_index: int, cameras: tuple[str, ...], task: str) -> dict[str, Any]:
+    frame: dict[str, Any] = {"observation.state": np.asarray(obs["agent_pos"], dtype=np.float32)}
+    for cam in cameras:
+        frame[f"observation.images.{cam}"] = np.asarray(obs["pixels"][cam], dtype=np.uint8)
+    frame["action"] = np.asarray(action, dtype=np.float32)
+    frame["next.reward"] = np.array([reward], dtype=np.float32)
+    frame["next.done"] = np.array([done], dtype=bool)
+    frame["next.success"] = np.array([success], dtype=bool)
+    frame["episode_strategy"] = np.array([strategy_index], dtype=np.int64)
+    frame["task"] = task
+    return frame
+
+
+def record_dataset(
+    task: str,
+    root: str | os.PathLike,
+    n_episodes: int,
+    *,
+    seed: int = 0,
+    obs_type: str = "state",
+    image_size: int = 64,
+    only_success: bool = False,
+    repo_id: str | None = None,
+    use_videos: bool = False,
+    strategy: str | None = None,
+    max_episode_steps: int | None = None,
+    progress: bool = True,
+) -> RecordReport:
+    """Roll out ``task``'s scripted expert ``n_episodes`` times and write a LeRobotDataset at ``root``.
+
+    Args:
+        task: registered task name (see :func:`~lerobot_dmpo.envs.tasks.list_tasks`).
+        root: dataset directory; must not exist yet.
+        n_episodes: episodes to *attempt* (with ``only_success`` fewer may be kept).
+        seed: episode ``i`` uses env seed ``seed + i`` and expert rng ``default_rng([seed, i])``.
+        obs_type: ``"state"`` or ``"pixels_agent_pos"`` (adds every camera of the task).
+        image_size: side of the square camera images.
+        only_success: drop episodes in which the expert failed.
+        repo_id: dataset id stored in the metadata (default ``local/<root name>``); load the
+            dataset with ``LeRobotDataset(repo_id, root=root)``.
+        use_videos: store cameras as MP4 videos instead of PNG images.
+        strategy: force one expert strategy (default: drawn uniformly per episode).
+        max_episode_steps: episode time limit (default: the task's).
+        progress: show a tqdm progress bar and print the summary.
+
+    Returns:
+        A :class:`RecordReport` (expert success rate overall and per strategy, episodes kept, ...).
+
+    Raises:
+        ValueError: unknown task / strategy / obs_type, or ``only_success`` kept no episode.
+        FileExistsError: ``root`` exists.
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: PLC0415  (heavy import)
+    from tqdm.auto import tqdm  # noqa: PLC0415
+
+    spec = get_task(task)
+    expert = spec.make_expert()
+    _check_args(spec, obs_type, image_size, n_episodes, strategy, tuple(expert.strategies))
+    root = Path(root).expanduser().absolute()
+    if root.exists():
+        raise FileExistsError(
+            f"dataset root {root} already exists; dmpo-record never overwrites a dataset: "
+            "pick a new --root or delete the existing directory first"
+        )
+    repo_id = repo_id or f"local/{root.name}"
+    cameras = spec.cameras if obs_type == "pixels_agent_pos" else ()
+    strategies = tuple(expert.strategies)
+
+    root.parent.mkdir(parents=True, exist_ok=True)
+    tmp_root = root.parent / f".{root.name}.recording-{uuid.uuid4().hex[:8]}"
+    env = None
+    dataset = None
+    episodes: list[EpisodeRecord] = []
+    hf_bars_were_on = _hf_progress_bars(False)  # HF `datasets` prints a "Map" bar per saved episode
+    start = time.perf_counter()
+    total_steps = 0
+    try:
+        env = spec.make_env(obs_type=obs_type, image_size=image_size, render_mode=None,
+                            max_episode_steps=max_episode_steps)
+        horizon = int(env._max_episode_steps)
+        dataset = LeRobotDataset.create(
+            repo_id=repo_id,
+            fps=spec.fps,
+            features=dataset_features(spec, obs_type, image_size, use_videos),
+            root=tmp_root,
+            use_videos=use_videos,
+        )
+        loop_start = time.perf_counter()
+        bar = tqdm(range(n_episodes), desc=f"dmpo-record {spec.name}", unit="ep", disable=not progress)
+        n_success = 0
+        for i in bar:
+            obs, _ = env.reset(seed=seed + i)
+            chosen = expert.reset(env, np.random.default_rng([seed, i]), strategy=strategy)
+            s_idx = strategies.index(chosen)
+            success = False
+            length = 0
+            for _ in range(horizon):
+                action = np.asarray(expert.act(env, obs), dtype=np.float32)
+                next_obs, reward, terminated, truncated, info = env.step(action)
+                step_success = bool(info.get("is_success", False))
+                success = success or step_success
+                done = bool(terminated or truncated)
+                dataset.add_frame(_frame(obs, action, float(reward), done, step_success, s_idx, cameras,
+                                         spec.description))
+                obs = next_obs
+                length += 1
+                if done:
+                    break
+            total_steps += length
+            n_success += success
+            keep = success or not only_success
+            if keep:
+                episode_index = dataset.num_episodes
+                dataset.save_episode()
+            else:
+                episode_index = None
+                dataset.clear_episode_buffer()
+            episodes.append(EpisodeRecord(i, seed + i, chosen, success, length, keep, episode_index))
+            bar.set_postfix(success=f"{n_success / (i + 1):.0%}", kept=sum(e.kept for e in episodes))
+        bar.close()
+        n_kept = sum(e.kept for e in episodes)
+        if n_kept == 0:
+            raise ValueError(
+                f"the expert succeeded in none of the {n_episodes} episodes of {spec.name}, so only_success "
+                "kept nothing and no dataset was written; record more episodes or drop --only-success"
+            )
+        loop_seconds = time.perf_counter() - loop_start
+        dataset.finalize()
+        report = _make_report(spec.name, root, repo_id, episodes, time.perf_counter() - start,
+                              total_steps / loop_seconds if loop_seconds > 0 else float("inf"),
+                              strategies, strategy)
+        sidecar = {
+            "format": "dmpo_record/1",
+            "task": spec.name,
+            "suite": spec.suite,
+            "description": spec.description,
+            "repo_id": repo_id,
+            "seed": seed,
+            "seeding": "episode i: env.reset(seed=seed + i), expert rng numpy.random.default_rng([seed, i])",
+            "obs_type": obs_type,
+            "image_size": image_size if cameras else None,
+            "cameras": list(cameras),
+            "use_videos": use_videos,
+            "max_episode_steps": horizon,
+            "only_success": only_success,
+            "forced_strategy": strategy,
+            "strategies": list(strategies),
+            "n_episodes_attempted": n_episodes,
+            "n_episodes_kept": report.n_kept,
+            "n_frames": report.n_frames,
+            "expert_success_rate": report.success_rate,
+            "expert_success_rate_per_strategy": report.success_rate_per_strategy,
+            "episodes": [asdict(e) for e in episodes],
+        }
+        (tmp_root / "meta" / SIDECAR_NAME).write_text(json.dumps(sidecar, indent=2) + "\n")
+        if root.exists():  # appeared while we were recording
+            raise FileExistsError(f"dataset root {root} was created by someone else during recording; "
+                                  f"nothing was written there (pick a new --root)")
+        os.rename(tmp_root, root)
+    except BaseException:
+        if dataset is not None:
+            try:
+                dataset.finalize()  # release writers / image threads before deleting their files
+            except Exception:  # noqa: BLE001, S110  (the original error matters, not this one)
+                pass
+        shutil.rmtree(tmp_root, ignore_errors=True)
+        raise
+    finally:
+        if env is not None:
+            env.close()
+        if hf_bars_were_on:
+            _hf_progress_bars(True)
+    if progress:
+        print(report.summary())
+    return report
+
+
+def _hf_progress_bars(enable: bool) -> bool:
+    """Enable/disable the progress bars of HF ``datasets``; returns whether they were enabled."""
+    try:
+        from datasets.utils import logging as hf_logging  # noqa: PLC0415
+    except ImportError:  # pragma: no cover
+        return False
+    was = hf_logging.is_progress_bar_enabled()
+    (hf_logging.enable_progress_bar if enable else hf_logging.disable_progress_bar)()
+    return was
+
+
+def _make_report(task: str, root: Path, repo_id: str, episodes: list[EpisodeRecord], seconds: float,
+                 frames_per_second: float, strategies: tuple[str, ...], forced: str | None) -> RecordReport:
+    order = [s for s in strategies if forced is None or s == forced]
+    counts = Counter(e.strategy for e in episodes)
+    wins = Counter(e.strategy for e in episodes if e.success)
+    return RecordReport(
+        task=task,
+        root=root,
+        repo_id=repo_id,
+        n_episodes=len(episodes),
+        n_kept=sum(e.kept for e in episodes),
+        n_frames=sum(e.length for e in episodes if e.kept),
+        success_rate=sum(e.success for e in episodes) / len(episodes),
+        success_rate_per_strategy={s: (wins[s] / counts[s] if counts[s] else None) for s in order},
+        episodes_per_strategy={s: counts[s] for s in order},
+        seconds=seconds,
+        frames_per_second=frames_per_second,
+        episodes=episodes,
+    )
+
+
+# ---------------------------------------------------------------------- CLI
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="dmpo-record",
+        description=(
+            "Record scripted-expert demonstrations of a simulated task into a LeRobotDataset v3 "
+            "(observation.state, optional observation.images.<camera>, action, next.reward, "
+            "next.done, next.success, a task string). Episode i uses env seed SEED+i, so the "
+            "same arguments always give the same dataset."
+        ),
+        epilog=(
+            "examples:\n"
+            "  dmpo-record --task PickCube-v1 --root data/pickcube --n-episodes 100\n"
+            "  dmpo-record --task PickCube-v1 --root data/pickcube_px --n-episodes 50 "
+            "--obs-type pixels_agent_pos --image-size 64 --only-success\n"
+            "  dmpo-record --task FetchPickAndPlace-v4 --root data/fetch --n-episodes 200\n"
+            "  dmpo-record --list-tasks\n\n"
+            "then train with:\n"
+            "  lerobot-train --policy.type=dmpo --dataset.repo_id=local/pickcube "
+            "--dataset.root=data/pickcube ...\n"
+            "and evaluate with:\n"
+            "  lerobot-eval --policy.path=CKPT --env.type=maniskill --env.task=PickCube-v1"
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--task", help="task name (see --list-tasks), e.g. PickCube-v1, FetchPickAndPlace-v4")
+    p.add_argument("--root", help="output dataset directory; must not exist yet (never overwritten)")
+    p.add_argument("--n-episodes", "--n_episodes", dest="n_episodes", type=int, default=50,
+                   help="episodes to attempt (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="base seed: episode i uses env seed SEED+i (default: %(default)s)")
+    p.add_argument("--obs-type", "--obs_type", dest="obs_type", choices=OBS_TYPES, default="state",
+                   help="'state' (agent_pos only) or 'pixels_agent_pos' (adds every camera of the task) "
+                        "(default: %(default)s)")
+    p.add_argument("--image-size", "--image_size", dest="image_size", type=int, default=64,
+                   help="side of the square camera images, pixels_agent_pos only (default: %(default)s)")
+    p.add_argument("--only-success", "--only_success", dest="only_success", action="store_true",
+                   help="keep only episodes in which the expert succeeded")
+    p.add_argument("--repo-id", "--repo_id", dest="repo_id", default=None,
+                   help="dataset id stored in the metadata (default: local/<root directory name>)")
+    p.add_argument("--video", dest="use_videos", action="store_true",
+                   help="store cameras as MP4 videos instead of PNG images (images load faster on CPU)")
+    p.add_argument("--strategy", default=None,
+                   help="force one expert strategy (default: drawn at random per episode)")
+    p.add_argument("--max-episode-steps", "--max_episode_steps", dest="max_episode_steps", type=int,
+                   default=None, help="episode time limit (default: the task's)")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    p.add_argument("--list-tasks", action="store_true", help="list the known tasks and exit")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.list_tasks:
+        for name in list_tasks():
+            spec = get_task(name)
+            print(f"{name:24s} suite={spec.suite:18s} state_dim={spec.state_dim:<3d} action_dim={spec.action_dim} "
+                  f"cameras={','.join(spec.cameras) or '-'}  strategies={','.join(spec.make_expert().strategies)}")
+        return 0
+    if not args.task or not args.root:
+        parser.error("--task and --root are required (see --list-tasks for the task names)")
+    try:
+        report = record_dataset(
+            args.task, args.root, args.n_episodes, seed=args.seed, obs_type=args.obs_type,
+            image_size=args.image_size, only_success=args.only_success, repo_id=args.repo_id,
+            use_videos=args.use_videos, strategy=args.strategy, max_episode_steps=args.max_episode_steps,
+            progress=args.progress,
+        )
+    except (ValueError, FileExistsError) as e:
+        parser.exit(2, f"dmpo-record: error: {e}\n")
+    except KeyboardInterrupt:
+        parser.exit(130, "dmpo-record: interrupted; no dataset was written\n")
+    if not args.progress:  # with the bar on, record_dataset printed it already
+        print(report.summary())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,207 @@
+"""``lerobot-eval --env.type=maniskill|gymnasium_robotics`` on freshly trained tiny ``dmpo`` checkpoints.
+
+Real pipeline: expert data from ``record_dataset``, the real ``lerobot-train`` and ``lerobot-eval``
+console scripts as subprocesses. Checkpoints are made once per module.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import subprocess
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from conftest import TEST_ENV, VENV_BIN, run_cli
+
+from lerobot_dmpo.envs.configs import FeatureMismatchError, GymRoboticsEnvConfig, ManiSkillEnvConfig
+from lerobot_dmpo.envs.record import record_dataset
+
+pytestmark = pytest.mark.integration
+
+
+def _train(data_root: Path, out: Path, extra: tuple[str, ...] = ()) -> Path:
+    run_cli([
+        "lerobot-train", "--policy.type=dmpo", "--policy.hidden_dim=64", "--policy.num_blocks=1",
+        "--policy.state_embed_dim=32", "--policy.time_embed_dim=16", "--policy.scheduler_warmup_steps=5",
+        "--policy.device=cpu", "--policy.push_to_hub=false",
+        f"--dataset.repo_id=local/{data_root.name}", f"--dataset.root={data_root}", f"--output_dir={out}",
+        "--steps=20", "--batch_size=16", "--save_freq=20", "--log_freq=10", "--env_eval_freq=0",
+        "--num_workers=0", "--wandb.enable=false", "--seed=0", *extra,
+    ], timeout=600)
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    assert (ckpt / "model.safetensors").is_file() and (ckpt / "config.json").is_file()
+    return ckpt
+
+
+def _eval(ckpt: Path, out: Path, env_args: list[str], batch_size: int = 1) -> dict:
+    proc = run_cli([
+        "lerobot-eval", f"--policy.path={ckpt}", *env_args, "--eval.n_episodes=2",
+        f"--eval.batch_size={batch_size}", "--policy.device=cpu", f"--output_dir={out}", "--seed=0",
+    ], timeout=600)
+    assert "pc_success" in proc.stdout + proc.stderr  # printed by lerobot-eval
+    info = json.loads((out / "eval_info.json").read_text())
+    overall = info["overall"]
+    assert overall["n_episodes"] == 2 and 0.0 <= overall["pc_success"] <= 100.0
+    assert np.isfinite(overall["avg_sum_reward"])
+    assert len(info["per_task"][0]["metrics"]["successes"]) == 2
+    return info
+
+
+@pytest.fixture(scope="module")
+def fetch_ckpt(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("fetch")
+    record_dataset("FetchPickAndPlace-v4", tmp / "fetch", 4, seed=0, progress=False)
+    return _train(tmp / "fetch", tmp / "train")
+
+
+@pytest.fixture(scope="module")
+def pick_ckpt(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("pick")
+    record_dataset("PickCube-v1", tmp / "pick", 3, seed=0, progress=False)
+    return _train(tmp / "pick", tmp / "train")
+
+
+def test_eval_maniskill_pickcube(pick_ckpt, tmp_path):
+    info = _eval(pick_ckpt, tmp_path / "eval", [
+        "--env.type=maniskill", "--env.task=PickCube-v1", "--env.episode_length=20", "--env.render_size=64",
+    ])
+    videos = info["overall"]["video_paths"]
+    assert len(videos) == 2 and all(Path(v).stat().st_size > 0 for v in videos)
+
+
+def test_eval_gymnasium_robotics_fetch(fetch_ckpt, tmp_path):
+    # batch of 2 sub-envs: exercises SAME_STEP autoreset + FreezeAfterEpisodeEnd in the vector env
+    info = _eval(fetch_ckpt, tmp_path / "eval", [
+        "--env.type=gymnasium_robotics", "--env.task=FetchPickAndPlace-v4", "--env.episode_length=25",
+    ], batch_size=2)
+    assert len(info["overall"]["video_paths"]) == 2
+
+
+@pytest.mark.slow  # a third tiny checkpoint (~40 s on a busy 2-core machine)
+def test_eval_with_camera_images(tmp_path):
+    """A policy trained on recorded images evaluates on the env's images as is (same keys and shapes)."""
+    record_dataset("FetchPickAndPlace-v4", tmp_path / "fetch_px", 2, seed=0, obs_type="pixels_agent_pos",
+                   image_size=32, progress=False)
+    ckpt = _train(tmp_path / "fetch_px", tmp_path / "train", ("--policy.vit_width=32", "--policy.vit_heads=2",
+                                                                "--policy.image_embed_dim=32"))
+    cfg = json.loads((ckpt / "config.json").read_text())
+    assert cfg["input_features"]["observation.images.front"]["shape"] == [3, 32, 32]
+    _eval(ckpt, tmp_path / "eval", [
+        "--env.type=gymnasium_robotics", "--env.task=FetchPickAndPlace-v4", "--env.obs_type=pixels_agent_pos",
+        "--env.image_size=32", "--env.episode_length=15",
+    ])
+
+
+def test_mismatched_policy_fails_early_with_a_clear_error(fetch_ckpt, tmp_path):
+    cmd = [str(VENV_BIN / "lerobot-eval"), f"--policy.path={fetch_ckpt}", "--env.type=maniskill",
+           "--env.task=PickCube-v1", "--eval.n_episodes=2", "--eval.batch_size=1", "--policy.device=cpu",
+           f"--output_dir={tmp_path / 'eval'}"]
+    proc = subprocess.run(cmd, env=TEST_ENV, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    err = proc.stderr
+    assert "FeatureMismatchError" in err, err[-3000:]
+    assert "`observation.state`: the policy expects shape (28,), the env gives (42,)" in err
+    assert "--env.type=gymnasium_robotics --env.task=FetchPickAndPlace-v4" in err  # where it would fit
+    assert "size mismatch" not in err  # failed before loading weights into a wrong-shaped model
+
+
+# ---------------------------------------------------------------------------------------------
+# In-process checks of the env configs (cheap: no simulator is built unless stated)
+
+
+@pytest.fixture()
+def fetch_policy_cfg(fetch_ckpt):
+    from lerobot.configs import PreTrainedConfig
+
+    return PreTrainedConfig.from_pretrained(fetch_ckpt)
+
+
+def _with_inputs(policy_cfg, **extra):
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    cfg = copy.deepcopy(policy_cfg)
+    for key, shape in extra.items():
+        key = key.replace("__", ".")
+        if key == "action":
+            cfg.output_features["action"] = PolicyFeature(type=FeatureType.ACTION, shape=shape)
+        else:
+            cfg.input_features[key] = PolicyFeature(type=FeatureType.VISUAL, shape=shape)
+    return cfg
+
+
+def test_feature_check_messages(fetch_policy_cfg):
+    env = GymRoboticsEnvConfig(task="FetchPickAndPlace-v4")
+    env.check_policy_features(fetch_policy_cfg)  # the policy's own task: fine
+
+    want_cam = _with_inputs(fetch_policy_cfg, observation__images__front=(3, 64, 64))
+    with pytest.raises(FeatureMismatchError, match=r"`observation.images.front`: the policy expects shape "
+                                                   r"\(3, 64, 64\), the env does not provide it.*"
+                                                   r"--env.obs_type=pixels_agent_pos --env.image_size=64"):
+        env.check_policy_features(want_cam)
+    small = GymRoboticsEnvConfig(task="FetchPickAndPlace-v4", obs_type="pixels_agent_pos", image_size=32)
+    with pytest.raises(FeatureMismatchError, match=r"expects shape \(3, 64, 64\), the env gives \(3, 32, 32\)"
+                                                   r".*--env.image_size=64"):
+        small.check_policy_features(want_cam)
+    GymRoboticsEnvConfig(task="FetchPickAndPlace-v4", obs_type="pixels_agent_pos").check_policy_features(want_cam)
+
+    other_cam = _with_inputs(fetch_policy_cfg, observation__images__top=(3, 64, 64))
+    px = GymRoboticsEnvConfig(task="FetchPickAndPlace-v4", obs_type="pixels_agent_pos")
+    with pytest.raises(FeatureMismatchError, match=r"none named `top`.*--rename_map"):
+        px.check_policy_features(other_cam)
+    px.check_policy_features(other_cam, rename_map={"observation.images.front": "observation.images.top"})
+
+    with pytest.raises(FeatureMismatchError, match=r"`action`: the policy expects shape \(7,\), the env gives \(4,\)"):
+        env.check_policy_features(_with_inputs(fetch_policy_cfg, action=(7,)))
+
+
+def test_feature_check_runs_inside_lerobots_own_calls(fetch_policy_cfg):
+    """No explicit call needed: LeRobot's make_env / make_env_pre_post_processors trigger it."""
+    from lerobot.envs.factory import make_env, make_env_pre_post_processors
+
+    env_cfg = ManiSkillEnvConfig(task="PickCube-v1")
+    with pytest.raises(FeatureMismatchError, match=r"\(28,\).*\(42,\)"):
+        make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=fetch_policy_cfg)
+
+    def eval_like(cfg):  # what lerobot-eval does first: make_env(cfg.env, ...)
+        return make_env(cfg.env, n_envs=1)
+
+    with pytest.raises(FeatureMismatchError, match="observation.state"):
+        eval_like(SimpleNamespace(env=env_cfg, policy=fetch_policy_cfg, rename_map={}))
+
+    ok = GymRoboticsEnvConfig(task="FetchPickAndPlace-v4")
+    pre, post = make_env_pre_post_processors(env_cfg=ok, policy_cfg=fetch_policy_cfg)
+    assert len(pre.steps) == 0 and len(post.steps) == 0
+
+
+def test_env_config_contract():
+    from lerobot.envs.factory import make_env_config
+    from lerobot.envs.utils import env_to_policy_features
+
+    with pytest.raises(ValueError, match=r"unknown task 'PickCube-v1' in suite 'gymnasium_robotics'; known tasks: "
+                                         r".*FetchPickAndPlace-v4"):
+        make_env_config("gymnasium_robotics", task="PickCube-v1")
+    with pytest.raises(ValueError, match="obs_type"):
+        make_env_config("maniskill", obs_type="rgb")
+
+    ms = make_env_config("maniskill", task="PickCube-v1", obs_type="pixels_agent_pos", image_size=48)
+    assert ms.fps == 20 and ms.gym_kwargs["max_episode_steps"] is None
+    assert {k: tuple(v.shape) for k, v in env_to_policy_features(ms).items()} == {
+        "action": (4,), "observation.state": (42,), "observation.images.base_camera": (3, 48, 48),
+    }
+
+    cfg = GymRoboticsEnvConfig(task="FetchPickAndPlace-v4", episode_length=7, render_mode=None)
+    vec = cfg.create_envs(n_envs=2)["gymnasium_robotics"][0]
+    try:
+        assert list(vec.call("_max_episode_steps")) == [7, 7]
+        assert vec.call("task_description")[0].startswith("Pick up the block")
+        obs, _ = vec.reset(seed=[0, 1], options={"lerobot_new_rollout": True})
+        assert obs["agent_pos"].shape == (2, 28)
+        for _ in range(7):
+            obs, _, terminated, truncated, info = vec.step(np.zeros((2, 4), np.float32))
+        assert truncated.all() and "final_info" in info and "is_success" in info["final_info"]
+        assert vec.envs[0].render().shape == (16, 16, 3)  # render_mode=None: placeholder frames
+    finally:
+        vec.close()
