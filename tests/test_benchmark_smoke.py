@@ -1,0 +1,85 @@
+"""Smoke test of the benchmark script (``make bench``): it runs end to end and prints both tables.
+
+Only the shape of the output is checked: finite positive timings and ratios. No timing asserts
+(this machine's cores are shared, latency numbers are noise here).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+from conftest import TEST_ENV
+
+SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "benchmarks" / "latency.py"
+NUM = r"([0-9]+(?:\.[0-9]+)?)"
+
+
+def _table_rows(text: str, heading: str) -> list[list[str]]:
+    """Cells of the markdown table that follows ``heading`` (header and separator rows dropped)."""
+    assert heading in text, f"missing {heading!r} in:\n{text[-3000:]}"
+    section = text.split(heading, 1)[1]
+    block = []
+    for ln in section.splitlines():
+        if ln.startswith("|"):
+            block.append(ln)
+        elif block:
+            break
+    assert len(block) > 2, f"no table after {heading!r}:\n{section[:2000]}"
+    return [[c.strip() for c in ln.strip("|").split("|")] for ln in block[2:]]
+
+
+def _positive(cell: str) -> float:
+    m = re.fullmatch(NUM + r"x?", cell)
+    assert m, f"not a number: {cell!r}"
+    x = float(m.group(1))
+    assert math.isfinite(x) and x > 0, cell
+    return x
+
+
+def test_benchmark_quick_prints_both_tables(tmp_path):
+    out = tmp_path / "bench"
+    cmd = [sys.executable, str(SCRIPT), "--quick", "--threads", "1", "--repeats", "5", "--train-repeats", "2",
+           "--diffusion-down-dims", "16", "32", "--no-progress", "--out", str(out)]
+    proc = subprocess.run(cmd, env=TEST_ENV, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, f"{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
+    text = proc.stdout
+    assert "torch threads 1" in text and "CPU:" in text and "command:" in text
+
+    lat = _table_rows(text, "## (a) Latency per action chunk")
+    names = [r[0] for r in lat]
+    for expected in ("DMPO one-step", "DMPO 2-step", "DMPO 4-step", "floor: DMPO", "floor: nn.Sequential",
+                     "diffusion DDPM-100", "diffusion DDIM-10"):
+        assert any(expected in n for n in names), (expected, names)
+    for row in lat:
+        _, _params, nfe, n, median, p90, r_dmpo, r_floor = row
+        assert int(nfe) >= 1 and int(n) >= 1
+        for cell in (median, p90, r_dmpo, r_floor):
+            _positive(cell)
+    dmpo1 = next(r for r in lat if r[0].startswith("DMPO one-step"))
+    assert dmpo1[6] == "1.00x"
+
+    train = _table_rows(text, "## (b) BC training step")
+    assert len(train) == 6
+    methods = {(r[0], r[1]) for r in train}
+    for disp in ("off", "infonce_l2"):
+        for name in ("MeanFlow, JVP target", "MeanFlow, finite-difference target", "plain flow matching"):
+            assert (name, disp) in methods, methods
+    for row in train:
+        for cell in row[4:]:
+            _positive(cell)
+        if row[0] == "plain flow matching":
+            assert row[-1] == "1.00x"
+
+    # --out: markdown with both tables and JSON with the same rows.
+    md = (tmp_path / "bench.md").read_text()
+    assert "## (a)" in md and "## (b)" in md
+    data = json.loads((tmp_path / "bench.json").read_text())
+    assert data["meta"]["threads"] == 1
+    assert len(data["latency"]["rows"]) == len(lat) and len(data["train"]["rows"]) == 6
+    for row in data["latency"]["rows"] + data["train"]["rows"]:
+        assert row["median_ms"] > 0 and math.isfinite(row["median_ms"]) and len(row["times_ms"]) == row["n"]

@@ -1,0 +1,156 @@
+"""PPO fine-tuning loop: return goes up on a fast env, checkpoints round-trip, runs resume.
+
+The fast tests use ``toy_reach`` (no simulator) and a small randomly initialised ``dmpo``
+checkpoint; the integration test runs the real CLIs (``lerobot-train`` -> ``dmpo-finetune`` ->
+``lerobot-eval``) on FetchReach.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from lerobot_dmpo.modeling_dmpo import DMPOPolicy
+from torchrl_ext.finetune import FinetuneConfig, main, run
+from torchrl_ext.testing import tiny_dmpo_policy
+
+torch.set_num_threads(1)
+
+
+def _save_tiny_checkpoint(path: Path) -> Path:
+    policy, pre, post = tiny_dmpo_policy(4, 2, horizon=4, n_action_steps=2, seed=0)
+    for obj in (policy, pre, post):
+        obj.save_pretrained(path)
+    return path
+
+
+def _cfg(ckpt: Path, out: Path, **kw) -> FinetuneConfig:
+    base = dict(
+        checkpoint=str(ckpt), task="toy_reach", output_dir=str(out), seed=0, num_envs=8,
+        env_steps_per_batch=1024, minibatch_size=128, num_epochs=5, actor_lr=3e-5, critic_lr=1e-3,
+        exploration_sigma_min=0.1, exploration_sigma_max=1.0, reward_scale=0.1, bc_coeff=0.0,
+        critic_warmup_iters=1, eval_every=0, eval_episodes=10, save_every=0, progress=False,
+    )
+    base.update(kw)
+    return FinetuneConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("ft")
+    ckpt = _save_tiny_checkpoint(tmp / "bc" / "pretrained_model")
+    summary = run(_cfg(ckpt, tmp / "out", total_env_steps=30_720))
+    return ckpt, tmp / "out", summary
+
+
+def test_ppo_raises_return(trained):
+    _, out, summary = trained
+    before, after = summary["initial_eval"]["eval_return"], summary["final_eval"]["eval_return"]
+    print(f"toy_reach deterministic eval return: before {before:.2f} -> after {after:.2f}")
+    assert after > before + 5.0, (before, after)
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    train_rows = [r for r in rows if "approx_kl" in r]
+    assert len(train_rows) >= 20
+    for key in ("approx_kl", "kl_approx", "clip_fraction", "explained_variance", "loss_critic", "fps",
+                "train_return", "train_success", "bc_coeff", "epochs"):
+        assert key in train_rows[-1], key
+    assert not train_rows[0]["actor_trained"] and train_rows[1]["actor_trained"]  # critic warm-up
+    assert (out / "curve.png").is_file() and (out / "summary.json").is_file()
+
+
+def test_checkpoint_round_trips_through_lerobot_loader(trained):
+    from lerobot.policies.factory import make_pre_post_processors
+
+    bc, out, summary = trained
+    path = Path(summary["checkpoint"])
+    assert (out / "checkpoints" / "last" / "pretrained_model").resolve() == path.resolve()
+    for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"):
+        assert (path / name).is_file(), name
+    policy = DMPOPolicy.from_pretrained(str(path))
+    assert policy.config.type == "dmpo"
+    assert policy.config.exploration_sigma_max == 1.0  # fine-tuning bounds recorded
+    # the EMA copy (what LeRobot acts with) holds the fine-tuned weights, which moved from the BC ones
+    for a, b in zip(policy.ema_model.state_dict().values(), policy.model.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    bc_weights = load_file(bc / "model.safetensors")
+    ft_weights = load_file(path / "model.safetensors")
+    key = next(k for k in ft_weights if k.startswith("model.velocity.out_proj.weight"))
+    assert not torch.equal(bc_weights[key], ft_weights[key])
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(path))
+    batch = pre({"observation.state": torch.tensor([[0.1, -0.2, 0.5, 0.3]])})
+    policy.reset()
+    action = post(policy.select_action(batch))
+    assert action.shape == (1, 2) and torch.isfinite(action).all()
+
+
+def test_resume_continues_from_last_checkpoint(tmp_path):
+    ckpt = _save_tiny_checkpoint(tmp_path / "bc" / "pretrained_model")
+    out = tmp_path / "out"
+    args = [f"--checkpoint={ckpt}", "--task=toy_reach", f"--output_dir={out}", "--num_envs=2",
+            "--env_steps_per_batch=64", "--minibatch_size=16", "--num_epochs=1", "--eval_episodes=1",
+            "--eval_every=0", "--save_every=1", "--progress=false", "--critic_warmup_iters=1",
+            "--bc_schedule=linear", "--bc_coeff=0.2", "--bc_decay_iters=10"]
+    main([*args, "--total_env_steps=128"])  # two iterations
+    state = torch.load(out / "checkpoints" / "last" / "training_state.pt", weights_only=False)
+    assert state["iteration"] == 2 and state["env_steps"] == 128
+    with pytest.raises(FileExistsError, match="resume"):
+        main([*args, "--total_env_steps=256"])
+    # an interrupted save leaves a partial temp folder: `last` still points at the complete one
+    (out / "checkpoints" / ".tmp_000003").mkdir()
+    (out / "checkpoints" / ".tmp_000003" / "partial").write_text("x")
+    assert (out / "checkpoints" / "last").resolve().name == "000002"
+    main(["--resume=true", f"--output_dir={out}", "--total_env_steps=256"])  # saved options + override
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["iteration"] == 4 and summary["env_steps"] == 256
+    state2 = torch.load(out / "checkpoints" / "last" / "training_state.pt", weights_only=False)
+    # the frozen BC reference survives the resume; the BC schedule kept counting (3 actor iterations)
+    bc = load_file(ckpt / "model.safetensors")
+    ref = {k: v for k, v in state2["loss"].items() if k.startswith("reference_network.")}
+    assert ref and all(torch.equal(v, bc["model." + k.removeprefix("reference_network.")]) for k, v in ref.items())
+    assert int(state2["loss"]["bc_schedule_step"]) == 3
+    assert float(state2["loss"]["bc_coeff"]) == pytest.approx(0.2 * (1 - 3 / 10))
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000001", "000002", "000003", "000004", "last"]
+
+
+def test_resume_without_checkpoint_and_missing_checkpoint_fail(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+        run(FinetuneConfig(task="toy_reach", output_dir=str(tmp_path / "o"), resume=True))
+    with pytest.raises(ValueError, match="--checkpoint is required"):
+        run(FinetuneConfig(task="toy_reach", output_dir=str(tmp_path / "o")))
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_cli_pipeline_lerobot_train_finetune_eval(tmp_path):
+    """lerobot-train (BC) -> dmpo-finetune (PPO, FetchReach) -> lerobot-eval on the fine-tuned checkpoint."""
+    from conftest import run_cli
+
+    from lerobot_dmpo.envs.record import record_dataset
+
+    record_dataset("FetchReach-v4", tmp_path / "reach", 3, seed=0, progress=False)
+    run_cli([
+        "lerobot-train", "--policy.type=dmpo", "--policy.hidden_dim=64", "--policy.num_blocks=1",
+        "--policy.state_embed_dim=32", "--policy.time_embed_dim=16", "--policy.scheduler_warmup_steps=5",
+        "--policy.device=cpu", "--policy.push_to_hub=false", "--dataset.repo_id=local/reach",
+        f"--dataset.root={tmp_path / 'reach'}", f"--output_dir={tmp_path / 'bc'}", "--steps=20", "--batch_size=16",
+        "--save_freq=20", "--env_eval_freq=0", "--num_workers=0", "--wandb.enable=false", "--seed=0",
+    ], timeout=600)
+    bc = tmp_path / "bc" / "checkpoints" / "last" / "pretrained_model"
+    run_cli([
+        "dmpo-finetune", f"--checkpoint={bc}", "--task=FetchReach-v4", f"--output_dir={tmp_path / 'ppo'}",
+        "--num_envs=2", "--env_steps_per_batch=64", "--minibatch_size=16", "--num_epochs=1",
+        "--total_env_steps=128", "--eval_episodes=1", "--progress=false",
+    ], timeout=600)
+    ft = tmp_path / "ppo" / "checkpoints" / "last" / "pretrained_model"
+    assert DMPOPolicy.from_pretrained(str(ft)).config.type == "dmpo"
+    run_cli([
+        "lerobot-eval", f"--policy.path={ft}", "--env.type=gymnasium_robotics", "--env.task=FetchReach-v4",
+        "--eval.n_episodes=2", "--eval.batch_size=1", "--policy.device=cpu",
+        f"--output_dir={tmp_path / 'eval'}", "--seed=0",
+    ], timeout=600)
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 2
