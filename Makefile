@@ -41,7 +41,7 @@ demo: $(STAMP)
 	$(VENV)/bin/python examples/demo.py $(DEMO_ARGS)
 
 bench: $(STAMP)
-	$(VENV)/bin/python examples/benchmarks/latency.py
+	$(VENV)/bin/python examples/benchmarks/latency.py --out outputs/benchmarks/latency
 
 clean:
 	rm -rf $(VENV) outputs

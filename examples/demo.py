@@ -37,7 +37,7 @@ class Args:
     ppo_frames: int = 20000  # environment frames of PPO fine-tuning (0: skip the stage)
     out: str = "outputs/demo"
     seed: int = 0
-    threads: int = 2
+    threads: int = 1  # torch threads per process (more than 1 thrashes when processes overlap)
     overwrite: bool = False
 
 
@@ -128,7 +128,10 @@ def write_report(out: Path, args: Args, train_rows: list[dict], evals: dict[str,
     names = list(evals)
     plot_bars(plots / "success.png", names, [evals[n]["success_rate"] for n in names], ylabel="success rate",
               title=f"{args.task}: success over {args.eval_episodes} episodes (95% CI)",
-              errors=[evals[n]["ci95"] for n in names])
+              errors=[evals[n]["ci95"] for n in names], ylim=(0, 1.05))
+    ppo_curve = out / "ppo" / "curve.png"
+    if ppo_curve.exists():
+        shutil.copy(ppo_curve, plots / "ppo_curve.png")
     plot_bars(plots / "latency.png", list(latency), list(latency.values()), ylabel="ms per action chunk",
               title=f"DMPO chunk latency ({args.threads} threads)")
 
@@ -147,7 +150,10 @@ def write_report(out: Path, args: Args, train_rows: list[dict], evals: dict[str,
         lo, hi = e["ci95"]
         lines.append(f"| {name} | {e['success_rate']:.1%} | [{lo:.1%}, {hi:.1%}] | {e['n_episodes']} | "
                      f"{e['avg_sum_reward']:.3f} |")
-    lines += ["", "![success](plots/success.png)", "", "## BC training", ""]
+    lines += ["", "![success](plots/success.png)", ""]
+    if (plots / "ppo_curve.png").exists():
+        lines += ["## PPO fine-tuning (dmpo-finetune)", "", "![ppo](plots/ppo_curve.png)", ""]
+    lines += ["## BC training", ""]
     if train_rows:
         lines.append(f"MeanFlow loss {train_rows[0].get('meanflow_loss', float('nan')):.3f} at step "
                      f"{int(train_rows[0]['step'])} -> {train_rows[-1].get('meanflow_loss', float('nan')):.3f} at step "
@@ -209,11 +215,12 @@ def main() -> None:
     if args.ppo_frames > 0:
         t0 = time.time()
         ppo_dir = out / "ppo"
-        run(["dmpo-finetune", "--checkpoint", str(bc_ckpt), "--task", args.task, "--output-dir", str(ppo_dir),
-             "--total-frames", str(args.ppo_frames), "--seed", str(args.seed)], out / "logs" / "ppo.log", threads)
+        run(["dmpo-finetune", f"--checkpoint={bc_ckpt}", f"--task={args.task}", f"--output_dir={ppo_dir}",
+             f"--total_env_steps={args.ppo_frames}", f"--seed={args.seed}", f"--eval_episodes={args.eval_episodes}"],
+            out / "logs" / "ppo.log", threads)
         durations["PPO (dmpo-finetune)"] = time.time() - t0
         t0 = time.time()
-        evals["BC + PPO"] = lerobot_eval(ppo_dir / "pretrained_model", args, out / "eval_ppo",
+        evals["BC + PPO"] = lerobot_eval(ppo_dir / "checkpoints" / "last" / "pretrained_model", args, out / "eval_ppo",
                                          out / "logs" / "eval_ppo.log")
         durations["eval PPO"] = time.time() - t0
 

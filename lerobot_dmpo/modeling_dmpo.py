@@ -17,8 +17,8 @@ from torch import Tensor, nn
 
 from .configuration_dmpo import DMPOConfig
 from .generative.dispersive import FeatureCapture, dispersive_loss
-from .generative.flow import euler_sample, flow_matching_loss
-from .generative.meanflow import meanflow_loss, meanflow_sample
+from .generative.flow import euler_sample, euler_step, flow_matching_loss
+from .generative.meanflow import meanflow_loss, meanflow_sample, meanflow_step
 from .nn.encoders import ObservationEncoder
 from .nn.velocity import ExplorationStd, ResidualMLPVelocity, select_blocks
 
@@ -79,6 +79,14 @@ class DMPOModel(nn.Module):
     def u(self, z: Tensor, t: Tensor, r: Tensor, cond: Tensor) -> Tensor:
         """Average velocity over ``[r, t]``: ``(B, horizon, action_dim)``."""
         return self.velocity(z, t, r, cond)
+
+    def step_mean(self, z: Tensor, t: float | Tensor, r: float | Tensor, cond: Tensor) -> Tensor:
+        """One sampler jump from time ``t`` to ``r <= t`` (MeanFlow: average velocity over
+        ``[r, t]``; flow matching: an Euler step). The mean of each PPO exploration step."""
+        def u_fn(z_, t_, r_):
+            return self.u(z_, t_, r_, cond)
+        step = euler_step if self.config.generator == "flow_matching" else meanflow_step
+        return step(u_fn, z, t, r)
 
     def sample(self, cond: Tensor, noise: Tensor, num_steps: int | None = None) -> Tensor:
         """Normalised action chunk from noise ``(B, horizon, action_dim)`` in ``num_steps`` evaluations."""

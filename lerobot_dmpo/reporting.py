@@ -88,7 +88,8 @@ def plot_curves(path: Path, series: dict[str, tuple[list[float], list[float]]], 
 
 
 def plot_bars(path: Path, labels: list[str], values: list[float], *, ylabel: str, title: str,
-              errors: list[tuple[float, float]] | None = None, logy: bool = False) -> Path:
+              errors: list[tuple[float, float]] | None = None, logy: bool = False,
+              ylim: tuple[float, float] | None = None) -> Path:
     """Bar chart (optionally with asymmetric error bars given as (low, high) absolute values)."""
     import matplotlib
 
@@ -102,11 +103,14 @@ def plot_bars(path: Path, labels: list[str], values: list[float], *, ylabel: str
                 [hi - v for v, (_, hi) in zip(values, errors, strict=True)]]
     bars = ax.bar(labels, values, yerr=yerr, capsize=4, color="#4C72B0")
     for b, v in zip(bars, values, strict=True):
-        ax.annotate(f"{v:.3g}", (b.get_x() + b.get_width() / 2, b.get_height()), ha="center", va="bottom", fontsize=8)
+        ax.annotate(f"{v:.3g}", (b.get_x() + b.get_width() * 0.3, b.get_height()), ha="center", va="bottom",
+                    fontsize=8)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     if logy:
         ax.set_yscale("log")
+    if ylim is not None:
+        ax.set_ylim(*ylim)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path)

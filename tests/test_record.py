@@ -214,7 +214,10 @@ def test_ctrl_c_of_the_cli_leaves_no_dataset(tmp_path):
     root = tmp_path / "sigint"
     cmd = [str(VENV_BIN / "dmpo-record"), "--task", TASK, "--root", str(root), "--n-episodes", "100000",
            "--no-progress"]
-    proc = subprocess.Popen(cmd, env=TEST_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # A runner started in the background (CI, nohup) ignores SIGINT and its children inherit that;
+    # give the recorder the default disposition so Python turns SIGINT into KeyboardInterrupt.
+    proc = subprocess.Popen(cmd, env=TEST_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 120
         while not list((_leftovers(root)[0] / "data").rglob("*.parquet") if _leftovers(root) else []):

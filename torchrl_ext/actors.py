@@ -236,7 +236,6 @@ class DMPOActor(TensorDictModuleBase):
         self.n_obs_steps = cfg.n_obs_steps
         self.window = slice(cfg.n_obs_steps - 1, cfg.n_obs_steps - 1 + cfg.n_action_steps)
         self.clip = cfg.clip_sample_range
-        self.generator = cfg.generator
         model_keys = list(policy.model.input_keys)
         self.observation_keys = list(observation_keys) if observation_keys is not None else model_keys
         if len(self.observation_keys) != len(model_keys):
@@ -256,15 +255,11 @@ class DMPOActor(TensorDictModuleBase):
     def set_exploration_bounds(self, sigma_min: float, sigma_max: float) -> None:
         """Change ``[sigma_min, sigma_max]`` of the exploration std (config and network, so the saved
         checkpoint records it). The std keeps its relative position inside the range."""
-        if not 0 < sigma_min < sigma_max:
-            raise ValueError(f"need 0 < sigma_min < sigma_max, got {sigma_min}, {sigma_max}")
-        std = self.model.exploration_std
-        std.log_min, std.log_max = math.log(sigma_min), math.log(sigma_max)
+        self.model.exploration_std.set_bounds(sigma_min, sigma_max)
         for cfg in {id(self.config): self.config, id(self.policy.config): self.policy.config}.values():
             cfg.exploration_sigma_min, cfg.exploration_sigma_max = float(sigma_min), float(sigma_max)
         if self.policy.ema_model is not None:
-            ema_std = self.policy.ema_model.exploration_std
-            ema_std.log_min, ema_std.log_max = std.log_min, std.log_max
+            self.policy.ema_model.exploration_std.set_bounds(sigma_min, sigma_max)
 
     # -- construction ------------------------------------------------------------------------
     @classmethod
@@ -318,10 +313,7 @@ class DMPOActor(TensorDictModuleBase):
 
     def _step_mean(self, z: Tensor, t: Tensor, r: Tensor, cond: Tensor) -> Tensor:
         """Mean of one jump ``z - (t - r) u(z, t, r)`` (Euler ``u(z, t, t)`` for flow matching)."""
-        n = z.shape[0]
-        tv, rv = t.expand(n), r.expand(n)
-        u = self.model.u(z, tv, tv if self.generator == "flow_matching" else rv, cond)
-        return z - (t - r) * u
+        return self.model.step_mean(z, t, r, cond)
 
     def _sigma(self, z: Tensor, cond: Tensor, t: Tensor) -> Tensor:
         return self.model.exploration_std(z, cond, t.expand(z.shape[0]))
@@ -413,10 +405,7 @@ class DMPOActor(TensorDictModuleBase):
         z = cond.new_zeros(cond.shape[0], *self._chunk_shape())
         grid = time_grid(self.num_steps, device=cond.device, dtype=cond.dtype)
         for k in range(self.num_steps):
-            n = z.shape[0]
-            t, r = grid[k].expand(n), grid[k + 1].expand(n)
-            u = net.u(z, t, t if self.generator == "flow_matching" else r, cond)
-            z = z - (grid[k] - grid[k + 1]) * u
+            z = net.step_mean(z, grid[k], grid[k + 1], cond)
         if clamp:
             z = z.clamp(-self.clip, self.clip)
         return z, cond

@@ -31,14 +31,20 @@ def flow_matching_loss(
     return (u_fn(z, t, t) - (noise - action)).pow(2).flatten(1).sum(dim=1)
 
 
+def euler_step(u_fn: VelocityFn, z: Tensor, t: float | Tensor, r: float | Tensor) -> Tensor:
+    """One Euler step ``z_r = z_t - (t - r) u(z_t, t, t)`` with the instantaneous velocity."""
+    b = z.shape[0]
+    t_vec = torch.as_tensor(t, device=z.device, dtype=z.dtype).expand(b)
+    r_vec = torch.as_tensor(r, device=z.device, dtype=z.dtype).expand(b)
+    return z - _bcast(t_vec - r_vec, z) * u_fn(z, t_vec, t_vec)
+
+
 def euler_sample(u_fn: VelocityFn, noise: Tensor, num_steps: int, *, clip: float | None = 1.0) -> Tensor:
     """Integrate ``dz/dt = v`` from ``t = 1`` to ``0`` with ``num_steps`` Euler steps."""
     grid = time_grid(num_steps, device=noise.device, dtype=noise.dtype)
     z = noise
-    b = z.shape[0]
     for k in range(num_steps):
-        t = grid[k].expand(b)
-        z = z - _bcast(t - grid[k + 1].expand(b), z) * u_fn(z, t, t)
+        z = euler_step(u_fn, z, grid[k], grid[k + 1])
     if clip is not None:
         z = z.clamp(-clip, clip)
     return z

@@ -112,7 +112,7 @@ class ExplorationStd(nn.Module):
     ):
         super().__init__()
         self.horizon, self.action_dim = horizon, action_dim
-        self.log_min, self.log_max = math.log(sigma_min), math.log(sigma_max)
+        self.set_bounds(sigma_min, sigma_max)
         self.t_embed = SinusoidalEmbedding(time_embed_dim)
         self.net = nn.Sequential(
             nn.Linear(horizon * action_dim + cond_dim + time_embed_dim, hidden_dim), nn.Mish(),
@@ -120,6 +120,12 @@ class ExplorationStd(nn.Module):
         )
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
+
+    def set_bounds(self, sigma_min: float, sigma_max: float) -> None:
+        """Change the range; the std keeps its relative (log-space) position inside it."""
+        if not 0 < sigma_min < sigma_max:
+            raise ValueError(f"need 0 < sigma_min < sigma_max, got {sigma_min}, {sigma_max}")
+        self.log_min, self.log_max = math.log(sigma_min), math.log(sigma_max)
 
     def forward(self, z: Tensor, cond: Tensor, t: Tensor) -> Tensor:
         raw = self.net(torch.cat([z.flatten(1), cond, self.t_embed(t)], dim=-1))

@@ -1,0 +1,459 @@
+"""Evidence for issue 4 §5: PPO fine-tuning lifts an imperfect BC policy; Gaussian PPO from scratch beside it.
+
+One run, all with the real command-line tools of the package and of LeRobot:
+
+1. ``dmpo-record``    a few scripted-expert demonstrations of ``--task``
+2. ``lerobot-train``  BC of ``--policy.type=dmpo`` on them, kept short so that success is imperfect
+3. ``lerobot-eval``   success of the BC checkpoint (``--eval-episodes`` episodes)
+4. ``dmpo-finetune``  PPO fine-tuning (TorchRL Collector + GAE + DMPOLoss), evaluated periodically
+5. ``lerobot-eval``   success of the fine-tuned checkpoint, same episodes as in 3
+6. TorchRL's stock ``ClipPPOLoss`` with a Gaussian MLP actor (``ProbabilisticActor`` + ``TanhNormal``,
+   ``ValueOperator`` critic, ``Collector`` + ``GAE``) trained from scratch on the same task, reward
+   and env-step budget, evaluated on the same episodes
+
+and writes ``<out>/evidence.md`` (table with 95% Wilson intervals, env steps, wall time),
+``<out>/evidence.png`` (success vs env steps) and ``<out>/evidence.json``.
+
+Evaluation protocol. Every evaluation uses the same episodes: env seeds ``seed + 1_000_000 + i``,
+``i < --eval-episodes`` (disjoint from the demonstration seeds ``seed + i`` and the training seeds).
+Two numbers per DMPO checkpoint: ``lerobot-eval`` (the policy as LeRobot runs it: initial noise
+``e ~ N(0, I)``, seeded) and the deterministic ``e = 0`` action (``dmpo-finetune``'s evaluation, which
+is also what the curve shows). The Gaussian policy is evaluated with its mean action (it is not a
+LeRobot checkpoint). Both PPO runs get the task's own reward (sparse for Fetch: 1 on the success
+step, which ends the episode) and the task's time limit.
+
+Env steps. ``dmpo-finetune`` counts ``decisions x n_action_steps``, an upper bound (a chunk cut
+short by the end of an episode counts in full), so DMPO is charged at least the steps it used; the
+Gaussian run counts single env steps exactly, including the random-action steps used to set its
+observation normalisation.
+
+    .venv/bin/python examples/benchmarks/finetune_evidence.py --out outputs/finetune_evidence
+    .venv/bin/python examples/benchmarks/finetune_evidence.py --quick --out /tmp/evidence_smoke
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+VENV_BIN = Path(sys.executable).parent
+EVAL_SEED_OFFSET = 1_000_000  # dmpo-finetune evaluates on seeds cfg.seed + 1_000_000 + i
+
+# dmpo-finetune options found by short probes on FetchPickAndPlace-v4 (see the README); any of them
+# can be overridden with --dmpo-arg=--name=value.
+DMPO_DEFAULTS = {
+    "num_envs": 8,
+    "env_steps_per_batch": 4096,
+    "num_epochs": 5,
+    "minibatch_size": 256,
+    "actor_lr": 3e-5,
+    "critic_lr": 1e-3,
+    "exploration_sigma_min": 0.05,
+    "exploration_sigma_max": 0.3,
+    "target_kl": 0.05,
+    "critic_warmup_iters": 2,
+    "bc_schedule": "exponential",
+    "bc_coeff": 0.05,
+    "bc_rate": 0.9,
+    "gamma": 0.99,
+    "gae_lambda": 0.95,
+    "reward_scale": 1.0,
+}
+
+QUICK = {"demos": 2, "bc_steps": 20, "ppo_env_steps": 1024, "eval_episodes": 3, "eval_every_steps": 512}
+
+
+# ----------------------------------------------------------------------------- helpers
+def _env(threads: int) -> dict[str, str]:
+    return {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "OMP_NUM_THREADS": str(threads),
+            "MKL_NUM_THREADS": str(threads), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+            "TQDM_DISABLE": "1", "PYTHONUNBUFFERED": "1"}
+
+
+def run_cli(cmd: list[str], log: Path, threads: int) -> float:
+    """Run a console script of the venv with its output in ``log``; returns the wall time, raises on failure."""
+    exe = VENV_BIN / cmd[0]
+    full = [str(exe) if exe.exists() else cmd[0], *cmd[1:]]
+    print(f"$ {' '.join(full)}\n  (log: {log})", flush=True)
+    t0 = time.perf_counter()
+    with open(log, "w") as f:
+        proc = subprocess.run(full, env=_env(threads), stdout=f, stderr=subprocess.STDOUT, check=False)
+    seconds = time.perf_counter() - t0
+    if proc.returncode != 0:
+        tail = "".join(log.read_text(errors="replace").splitlines(keepends=True)[-30:])
+        raise SystemExit(f"step failed ({proc.returncode}) after {seconds:.0f}s: {' '.join(full)}\n{tail}")
+    print(f"  done in {seconds:.0f}s", flush=True)
+    return seconds
+
+
+def lerobot_eval(ckpt: Path, suite: str, task: str, n: int, seed: int, out: Path, log: Path, threads: int) -> dict:
+    from lerobot_dmpo.reporting import read_eval_info
+
+    seconds = run_cli([
+        "lerobot-eval", f"--policy.path={ckpt}", f"--env.type={suite}", f"--env.task={task}",
+        f"--eval.n_episodes={n}", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}",
+        f"--seed={seed}",
+    ], log, threads)
+    info = read_eval_info(out)
+    info["seconds"] = seconds
+    info["successes"] = round(info["success_rate"] * info["n_episodes"])
+    return info
+
+
+def rate_with_ci(successes: int, n: int) -> dict:
+    from lerobot_dmpo.reporting import wilson_interval
+
+    return {"success_rate": successes / n if n else float("nan"), "successes": successes, "n_episodes": n,
+            "ci95": wilson_interval(successes, n)}
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+# ----------------------------------------------------------------------------- Gaussian PPO baseline
+def gaussian_ppo(task: str, total_env_steps: int, *, eval_every_steps: int, eval_episodes: int, eval_seed: int,
+                 seed: int, out: Path, threads: int, num_envs: int = 8, frames_per_batch: int = 2048,
+                 num_epochs: int = 10, minibatch_size: int = 64, lr: float = 3e-4, gamma: float = 0.99,
+                 gae_lambda: float = 0.95, clip_epsilon: float = 0.2, entropy_coeff: float = 0.0,
+                 max_grad_norm: float = 0.5, norm_steps: int = 1024) -> dict:
+    """TorchRL's stock PPO (``ClipPPOLoss``, TanhNormal MLP actor, MLP critic) from scratch, CleanRL-style
+    hyper-parameters. Same base envs (``torchrl_ext.envs.task_env_factory``: task reward, time limit,
+    ``is_success``) as ``dmpo-finetune``; one action per env step. Writes ``metrics.jsonl``."""
+    import torch
+    from tensordict.nn import NormalParamExtractor, TensorDictModule
+    from torch import nn
+    from torchrl.collectors import Collector
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+    from torchrl.envs import Compose, InitTracker, ObservationNorm, RewardSum, StepCounter, TransformedEnv
+    from torchrl.envs.utils import ExplorationType
+    from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+
+    from torchrl_ext.envs import make_base_env, task_env_factory
+    from torchrl_ext.finetune import evaluate
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    out.mkdir(parents=True, exist_ok=True)
+    obs_key = "observation.state"
+    env_fn = task_env_factory(task)
+    t_start = time.perf_counter()
+
+    # Observation normalisation from random-action steps (counted in the budget).
+    probe = make_base_env(env_fn, num_envs)
+    probe.set_seed(seed + 2_000_000)
+    ro = probe.rollout(max(1, norm_steps // num_envs), break_when_any_done=False)  # random actions
+    probe.close()
+    obs = ro[obs_key].reshape(-1, ro[obs_key].shape[-1])
+    loc, scale = obs.mean(0), obs.std(0).clamp_min(1e-2)
+    env_steps = int(obs.shape[0])
+
+    def make_env(n: int) -> TransformedEnv:
+        return TransformedEnv(make_base_env(env_fn, n), Compose(
+            ObservationNorm(loc=loc.clone(), scale=scale.clone(), in_keys=[obs_key], standard_normal=True),
+            StepCounter(), RewardSum(), InitTracker()))
+
+    env, eval_env = make_env(num_envs), make_env(1)
+    obs_dim, act_dim = loc.shape[-1], env.action_spec.shape[-1]
+
+    def mlp(out_features: int) -> nn.Module:
+        return MLP(in_features=obs_dim, out_features=out_features, num_cells=[256, 256], activation_class=nn.Tanh)
+
+    actor_net = nn.Sequential(mlp(2 * act_dim), NormalParamExtractor())
+    actor = ProbabilisticActor(
+        TensorDictModule(actor_net, in_keys=[obs_key], out_keys=["loc", "scale"]),
+        spec=env.action_spec, in_keys=["loc", "scale"], distribution_class=TanhNormal,
+        distribution_kwargs={"low": -1.0, "high": 1.0}, return_log_prob=True,
+        default_interaction_type=ExplorationType.RANDOM,
+    )
+    critic = ValueOperator(mlp(1), in_keys=[obs_key])
+    with torch.no_grad():  # initialise lazy shapes
+        td = eval_env.reset()
+        actor(td)
+        critic(td)
+    loss_fn = ClipPPOLoss(actor, critic, clip_epsilon=clip_epsilon, entropy_bonus=entropy_coeff > 0,
+                          entropy_coeff=entropy_coeff if entropy_coeff > 0 else None, critic_coeff=0.5,
+                          loss_critic_type="l2", normalize_advantage=True)
+    gae = GAE(gamma=gamma, lmbda=gae_lambda, value_network=critic, average_gae=False)
+    optim = torch.optim.Adam(loss_fn.parameters(), lr=lr, eps=1e-5)
+
+    frames = max(num_envs, frames_per_batch // num_envs * num_envs)
+    budget = max(frames, total_env_steps - env_steps)
+    env.set_seed(seed)
+    collector = Collector(env, actor, frames_per_batch=frames, total_frames=math.ceil(budget / frames) * frames)
+    buffer = ReplayBuffer(storage=LazyTensorStorage(frames), sampler=SamplerWithoutReplacement(),
+                          batch_size=min(minibatch_size, frames))
+    metrics = out / "metrics.jsonl"
+    metrics.write_text("")
+
+    def log(row: dict) -> None:
+        with open(metrics, "a") as f:
+            f.write(json.dumps(row) + "\n")
+
+    row0 = {"iteration": 0, "env_steps": env_steps, **evaluate(actor, eval_env, eval_episodes, eval_seed),
+            "wall_s": time.perf_counter() - t_start}
+    log(row0)
+    next_eval = env_steps + eval_every_steps
+    it = 0
+    for data in collector:
+        it += 1
+        env_steps += int(data.numel())
+        with torch.no_grad():
+            gae(data)
+        buffer.empty()
+        buffer.extend(data.reshape(-1))
+        stats: dict[str, list[float]] = {}
+        for _ in range(num_epochs):
+            for _ in range(frames // buffer._batch_size):
+                o = loss_fn(buffer.sample())
+                loss = o["loss_objective"] + o["loss_critic"] + (o["loss_entropy"] if "loss_entropy" in o.keys() else 0)
+                optim.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(loss_fn.parameters(), max_grad_norm)
+                optim.step()
+                for k in ("kl_approx", "clip_fraction", "explained_variance", "loss_critic"):
+                    if k in o.keys():
+                        stats.setdefault(k, []).append(float(o[k].detach().mean()))
+        done = data["next", "done"].squeeze(-1)
+        row = {"iteration": it, "env_steps": env_steps, **{k: sum(v) / len(v) for k, v in stats.items()}}
+        if done.any():
+            row["train_success"] = float(data["next", "is_success"].squeeze(-1)[done].float().mean())
+            row["train_return"] = float(data["next", "episode_reward"].squeeze(-1)[done].mean())
+        last = env_steps >= total_env_steps
+        if env_steps >= next_eval or last:
+            row.update(evaluate(actor, eval_env, eval_episodes, eval_seed))
+            next_eval += eval_every_steps
+        row["wall_s"] = time.perf_counter() - t_start
+        log(row)
+        print(f"  gaussian-ppo it {it} steps {env_steps} train_success {row.get('train_success', float('nan')):.2f}"
+              + (f" eval_success {row['eval_success']:.2f}" if "eval_success" in row else ""), flush=True)
+        if last:
+            break
+    collector.shutdown()
+    final = {k: row[k] for k in ("eval_success", "eval_return", "eval_decisions")}  # the last row's evaluation
+    torch.save({"actor": actor.state_dict(), "critic": critic.state_dict(), "obs_loc": loc, "obs_scale": scale},
+               out / "gaussian_ppo.pt")
+    for e in (env, eval_env):
+        if not e.is_closed:
+            e.close()
+    return {"final_eval": final, "env_steps": env_steps, "seconds": time.perf_counter() - t_start,
+            "successes": round(final["eval_success"] * eval_episodes)}
+
+
+# ----------------------------------------------------------------------------- report
+def plot(path: Path, task: str, dmpo_rows: list[dict], gauss_rows: list[dict], bc_lerobot: dict,
+         ft_lerobot: dict, n_eval: int, demos: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from lerobot_dmpo.reporting import wilson_interval
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=130)
+
+    def curve(rows: list[dict], label: str, color: str) -> None:
+        rows = [r for r in rows if "eval_success" in r]
+        seen: dict[int, dict] = {}
+        for r in rows:
+            seen[int(r["env_steps"])] = r  # the final row repeats the last periodic one
+        xs = sorted(seen)
+        ys = [100 * seen[x]["eval_success"] for x in xs]
+        ci = [wilson_interval(round(seen[x]["eval_success"] * n_eval), n_eval) for x in xs]
+        ax.plot(xs, ys, marker="o", ms=3.5, color=color, label=label)
+        ax.fill_between(xs, [100 * lo for lo, _ in ci], [100 * hi for _, hi in ci], color=color, alpha=0.12)
+
+    curve(dmpo_rows, "BC + DMPO-PPO (dmpo-finetune), e = 0", "#C44E52")
+    curve(gauss_rows, "Gaussian PPO from scratch (ClipPPOLoss), mean action", "#4C72B0")
+    if dmpo_rows and "eval_success" in dmpo_rows[0]:
+        ax.scatter([0], [100 * dmpo_rows[0]["eval_success"]], marker="*", s=220, color="black", zorder=5,
+                   label=f"BC start ({demos} demos), e = 0")
+    x_end = max([r["env_steps"] for r in dmpo_rows + gauss_rows] or [1])
+    for ev, name, color, x in ((bc_lerobot, "BC", "#55A868", 0), (ft_lerobot, "BC + DMPO-PPO", "#8172B2", x_end)):
+        if ev:
+            lo, hi = ev["ci95"]
+            y = 100 * ev["success_rate"]
+            ax.errorbar([x], [y], yerr=[[y - 100 * lo], [100 * hi - y]], fmt="s", ms=6, capsize=4, color=color,
+                        zorder=6, label=f"{name}: lerobot-eval (95% CI)")
+    ax.set(xlabel="environment steps", ylabel=f"success rate (%), {n_eval} eval episodes", ylim=(-3, 103),
+           title=f"{task}: PPO fine-tuning of BC vs PPO from scratch")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7.5, loc="best")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _fmt(ev: dict) -> str:
+    lo, hi = ev["ci95"]
+    return f"{100 * ev['success_rate']:.1f}% | [{100 * lo:.1f}, {100 * hi:.1f}] | {ev['successes']}/{ev['n_episodes']}"
+
+
+def write_report(out: Path, args: argparse.Namespace, res: dict) -> Path:
+    r = res
+    bc_det, ft_det, g = r["bc_deterministic"], r["ppo_deterministic"], r["gaussian"]
+    lines = [
+        f"# PPO fine-tuning evidence: {args.task}", "",
+        f"`{r['command']}`", "",
+        f"{args.demos} scripted demonstrations ({r['record'].get('n_frames', '?')} frames), "
+        f"`lerobot-train --policy.type=dmpo` for {args.bc_steps} steps; PPO budget {args.ppo_env_steps} env steps; "
+        f"every evaluation on the same {args.eval_episodes} episodes (env seeds {r['eval_seed']}..."
+        f"{r['eval_seed'] + args.eval_episodes - 1}). 95% Wilson intervals.", "",
+        "| policy | evaluation | success | 95% CI | successes | PPO env steps | wall time (s) |",
+        "|---|---|---|---|---|---|---|",
+        f"| BC | `lerobot-eval` (e ~ N(0, I)) | {_fmt(r['bc_lerobot'])} | 0 | {r['times']['bc_train']:.0f} (BC) |",
+        f"| BC | deterministic e = 0 | {_fmt(bc_det)} | 0 | |",
+        f"| BC + DMPO-PPO | `lerobot-eval` (e ~ N(0, I)) | {_fmt(r['ppo_lerobot'])} | {r['ppo_env_steps']} | "
+        f"{r['times']['dmpo_finetune']:.0f} (PPO) |",
+        f"| BC + DMPO-PPO | deterministic e = 0 | {_fmt(ft_det)} | {r['ppo_env_steps']} | |",
+        f"| Gaussian PPO from scratch | mean action | {_fmt(g)} | {g['env_steps']} | {g['seconds']:.0f} |",
+        "",
+        f"Change from fine-tuning: **{100 * (r['ppo_lerobot']['success_rate'] - r['bc_lerobot']['success_rate']):+.1f} "
+        f"points** with `lerobot-eval`, {100 * (ft_det['success_rate'] - bc_det['success_rate']):+.1f} points "
+        "deterministic.", "",
+        "Wall time per stage (s): " + ", ".join(f"{k} {v:.0f}" for k, v in r["times"].items()) + ".", "",
+        "![curve](evidence.png)", "",
+        "dmpo-finetune options: `" + " ".join(r["dmpo_args"]) + "`", "",
+        "Env steps of DMPO count decisions x n_action_steps (an upper bound: a chunk cut short by the end of "
+        "an episode counts in full); the Gaussian run counts single steps, including its "
+        "observation-normalisation steps. Both use the task's reward and time limit.",
+    ]
+    path = out / "evidence.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+# ----------------------------------------------------------------------------- main
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="FetchPickAndPlace-v4", help="task of `dmpo-record --list-tasks`")
+    p.add_argument("--demos", type=int, default=20, help="demonstrations recorded (successful ones kept)")
+    p.add_argument("--bc-steps", type=int, default=1000, help="lerobot-train steps")
+    p.add_argument("--bc-batch-size", type=int, default=64)
+    p.add_argument("--ppo-env-steps", type=int, default=150_000, help="env-step budget of each PPO run")
+    p.add_argument("--eval-episodes", type=int, default=50, help="episodes per evaluation")
+    p.add_argument("--eval-every-steps", type=int, default=16_384, help="periodic evaluation interval (env steps)")
+    p.add_argument("--out", default="outputs/finetune_evidence")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1, help="torch / OMP threads of every stage")
+    p.add_argument("--dmpo-arg", action="append", default=[], metavar="--NAME=VALUE",
+                   help="extra / overriding dmpo-finetune option (repeatable), e.g. --dmpo-arg=--actor_lr=1e-4")
+    p.add_argument("--skip-gaussian", action="store_true", help="no Gaussian-PPO baseline")
+    p.add_argument("--overwrite", action="store_true", help="delete --out first if it exists")
+    p.add_argument("--quick", action="store_true", help=f"tiny smoke-test sizes {QUICK}")
+    args = p.parse_args(argv)
+    if args.quick:
+        for k, v in QUICK.items():
+            setattr(args, k, v)
+    return args
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    from lerobot_dmpo.envs.tasks import get_task
+
+    spec = get_task(args.task)
+    out = Path(args.out).resolve()
+    if out.exists():
+        if not args.overwrite:
+            raise SystemExit(f"{out} exists; pass --overwrite or choose another --out")
+        shutil.rmtree(out)
+    (out / "logs").mkdir(parents=True)
+    t_total = time.perf_counter()
+    times: dict[str, float] = {}
+    eval_seed = args.seed + EVAL_SEED_OFFSET
+    command = "python examples/benchmarks/finetune_evidence.py " + " ".join(sys.argv[1:] if argv is None else argv)
+
+    # 1. demonstrations
+    data = out / "data"
+    times["record"] = run_cli(["dmpo-record", "--task", args.task, "--root", str(data), "--n-episodes",
+                               str(args.demos), "--seed", str(args.seed), "--only-success", "--no-progress"],
+                              out / "logs" / "record.log", args.threads)
+    record_info = json.loads((data / "meta" / "dmpo_record.json").read_text())
+
+    # 2. BC with lerobot-train
+    bc_dir = out / "bc"
+    times["bc_train"] = run_cli([
+        "lerobot-train", "--policy.type=dmpo", "--policy.device=cpu", "--policy.push_to_hub=false",
+        f"--dataset.repo_id=local/{data.name}", f"--dataset.root={data}", f"--output_dir={bc_dir}",
+        f"--steps={args.bc_steps}", f"--batch_size={args.bc_batch_size}", f"--save_freq={args.bc_steps}",
+        f"--log_freq={max(1, args.bc_steps // 10)}", "--num_workers=0", "--env_eval_freq=0",
+        "--wandb.enable=false", f"--seed={args.seed}",
+    ], out / "logs" / "bc_train.log", args.threads)
+    bc_ckpt = bc_dir / "checkpoints" / "last" / "pretrained_model"
+
+    # 3. BC evaluated by lerobot-eval
+    bc_lerobot = lerobot_eval(bc_ckpt, spec.suite, args.task, args.eval_episodes, eval_seed, out / "eval_bc",
+                              out / "logs" / "eval_bc.log", args.threads)
+    times["eval_bc"] = bc_lerobot["seconds"]
+    print(f"  BC lerobot-eval success {bc_lerobot['success_rate']:.1%}", flush=True)
+
+    # 4. PPO fine-tuning with dmpo-finetune (its initial evaluation is the deterministic BC number)
+    ppo_dir = out / "dmpo_ppo"
+    opts = {**DMPO_DEFAULTS, "eval_episodes": args.eval_episodes}
+    steps_per_batch = int(opts["env_steps_per_batch"])
+    for a in args.dmpo_arg:
+        if a.startswith("--env_steps_per_batch="):
+            steps_per_batch = int(a.split("=", 1)[1])
+    opts["eval_every"] = max(1, round(args.eval_every_steps / steps_per_batch))
+    opts["save_every"] = 0
+    dmpo_args = [f"--{k}={v}" for k, v in opts.items()] + list(args.dmpo_arg)
+    times["dmpo_finetune"] = run_cli([
+        "dmpo-finetune", f"--checkpoint={bc_ckpt}", f"--task={args.task}", f"--output_dir={ppo_dir}",
+        f"--total_env_steps={args.ppo_env_steps}", f"--seed={args.seed}", f"--torch_threads={args.threads}",
+        "--progress=false", *dmpo_args,
+    ], out / "logs" / "dmpo_finetune.log", args.threads)
+    summary = json.loads((ppo_dir / "summary.json").read_text())
+    dmpo_rows = read_jsonl(ppo_dir / "metrics.jsonl")
+    ft_ckpt = Path(summary["checkpoint"])
+    n = args.eval_episodes
+    bc_det = rate_with_ci(round(summary["initial_eval"]["eval_success"] * n), n)
+    ppo_det = rate_with_ci(round(summary["final_eval"]["eval_success"] * n), n)
+
+    # 5. fine-tuned checkpoint evaluated by lerobot-eval
+    ppo_lerobot = lerobot_eval(ft_ckpt, spec.suite, args.task, n, eval_seed, out / "eval_dmpo_ppo",
+                               out / "logs" / "eval_dmpo_ppo.log", args.threads)
+    times["eval_dmpo_ppo"] = ppo_lerobot["seconds"]
+    print(f"  BC+PPO lerobot-eval success {ppo_lerobot['success_rate']:.1%}", flush=True)
+
+    # 6. Gaussian PPO from scratch, same task / reward / budget / evaluation episodes
+    gauss_rows: list[dict] = []
+    gauss = {"success_rate": float("nan"), "successes": 0, "n_episodes": 0, "ci95": (0.0, 1.0), "env_steps": 0,
+             "seconds": 0.0}
+    if not args.skip_gaussian:
+        print("$ Gaussian PPO from scratch (in process)", flush=True)
+        g = gaussian_ppo(args.task, args.ppo_env_steps, eval_every_steps=args.eval_every_steps, eval_episodes=n,
+                         eval_seed=eval_seed, seed=args.seed, out=out / "gaussian_ppo", threads=args.threads)
+        gauss = {**rate_with_ci(g["successes"], n), "env_steps": g["env_steps"], "seconds": g["seconds"]}
+        times["gaussian_ppo"] = g["seconds"]
+        gauss_rows = read_jsonl(out / "gaussian_ppo" / "metrics.jsonl")
+    times["total"] = time.perf_counter() - t_total
+
+    res = {
+        "command": command, "args": vars(args), "eval_seed": eval_seed, "record": {
+            k: record_info.get(k) for k in ("n_episodes_attempted", "n_episodes_kept", "n_frames",
+                                            "expert_success_rate")},
+        "bc_lerobot": bc_lerobot, "bc_deterministic": bc_det, "ppo_lerobot": ppo_lerobot,
+        "ppo_deterministic": ppo_det, "ppo_env_steps": summary["env_steps"], "gaussian": gauss,
+        "dmpo_args": dmpo_args, "times": times, "bc_checkpoint": str(bc_ckpt), "ppo_checkpoint": str(ft_ckpt),
+    }
+    plot(out / "evidence.png", args.task, dmpo_rows, gauss_rows, bc_lerobot, ppo_lerobot, n, args.demos)
+    (out / "evidence.json").write_text(json.dumps(res, indent=2, default=str))
+    report = write_report(out, args, res)
+    print(report.read_text())
+    print(f"report: {report}\nplot:   {out / 'evidence.png'}")
+    return res
+
+
+if __name__ == "__main__":
+    main()
