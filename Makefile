@@ -11,7 +11,7 @@ export WANDB_MODE ?= disabled
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install system-deps test test-all lint demo bench bench-tasks clean
+.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-finetune clean
 
 install: $(STAMP)
 
@@ -42,6 +42,12 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/python examples/benchmarks/latency.py --out outputs/benchmarks/latency
+
+bench-tasks: $(STAMP)
+	$(VENV)/bin/python examples/benchmarks/tasks.py
+
+bench-finetune: $(STAMP)
+	$(VENV)/bin/python examples/benchmarks/finetune_evidence.py
 
 clean:
 	rm -rf $(VENV) outputs

@@ -31,10 +31,10 @@ class Args:
 
     task: str = "FetchPickAndPlace-v4"  # any task of `dmpo-record --list-tasks`
     episodes: int = 100  # expert demonstrations recorded
-    bc_steps: int = 3000  # lerobot-train steps
-    batch_size: int = 128
+    bc_steps: int = 1500  # lerobot-train steps (data loading dominates a step on CPU)
+    batch_size: int = 32
     eval_episodes: int = 50  # lerobot-eval episodes per checkpoint
-    ppo_frames: int = 20000  # environment frames of PPO fine-tuning (0: skip the stage)
+    ppo_frames: int = 16384  # environment steps of PPO fine-tuning (0: skip the stage)
     out: str = "outputs/demo"
     seed: int = 0
     threads: int = 1  # torch threads per process (more than 1 thrashes when processes overlap)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import platform
 import re
 from pathlib import Path
 
@@ -32,6 +33,17 @@ def parse_train_log(text: str) -> list[dict[str, float]]:
                     continue
         rows.append(row)
     return rows
+
+
+def cpu_model() -> str:
+    """The CPU's model name (for benchmark headers)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:

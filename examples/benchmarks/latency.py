@@ -26,7 +26,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import shlex
 import sys
 import time
@@ -38,6 +37,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
+
+from lerobot_dmpo import reporting
 
 DEFAULT_UNET_DOWN_DIMS = (512, 1024, 2048)  # LeRobot DiffusionConfig default (~253M parameters)
 QUICK_UNET_DOWN_DIMS = (16, 32)
@@ -98,16 +99,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 # -- helpers -------------------------------------------------------------------------------------
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def count_params(*modules: nn.Module) -> int:
@@ -384,7 +375,7 @@ def main(args: argparse.Namespace) -> int:
         "lerobot": __import__("lerobot").__version__,
         "threads": torch.get_num_threads(),
         "interop_threads": torch.get_num_interop_threads(),
-        "cpu": cpu_model(),
+        "cpu": reporting.cpu_model(),
         "logical_cpus": os.cpu_count(),
         "loadavg_start": list(os.getloadavg()),
         "quick": args.quick,

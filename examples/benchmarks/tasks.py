@@ -35,7 +35,8 @@ policy needs two), so the state vector is given twice:
   a subclass of the plugin's env config whose env also returns ``environment_state`` (a copy of
   ``agent_pos``), which LeRobot's ``preprocess_observation`` maps to ``observation.environment_state``.
 
-Run (defaults sized for ~45 minutes on 2 shared CPU cores; see ``--help``)::
+Run (the defaults took 33 minutes on 2 shared CPU cores, where LeRobotDataset loading, ~5 ms per sample,
+is most of a training step; see ``--help``)::
 
     .venv/bin/python examples/benchmarks/tasks.py
     .venv/bin/python examples/benchmarks/tasks.py --quick        # smoke run, a few minutes
@@ -47,7 +48,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -55,6 +55,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+
+from lerobot_dmpo import reporting
 
 HERE = Path(__file__).resolve().parent
 VENV_BIN = Path(sys.executable).parent
@@ -74,7 +76,7 @@ class BenchMethod:
     key: str
     label: str  # table row
     short: str  # bar-chart label
-    run: str  # which training run (TRAIN_RUNS key) provides the checkpoint
+    run: str  # which training run (train_flags) provides the checkpoint
     nfe: int  # network evaluations per action chunk
     eval_args: tuple[str, ...] = ()  # extra lerobot-eval flags
     env_state: bool = False  # evaluate with the *_envstate env type (state also as environment_state)
@@ -133,21 +135,21 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS), help="tasks (dmpo-record --list-tasks)")
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS), help="methods to run")
     p.add_argument("--episodes", type=int, default=None, help="expert demonstrations per task [100; --quick 4]")
-    p.add_argument("--steps", type=int, default=None, help="lerobot-train steps, every method [2000; --quick 20]")
-    p.add_argument("--batch-size", type=int, default=None, help="lerobot-train batch size, every method [64; --quick 8]")
+    p.add_argument("--steps", type=int, default=None, help="lerobot-train steps, every method [1200; --quick 20]")
+    p.add_argument("--batch-size", type=int, default=None, help="lerobot-train batch size, every method [32; --quick 8]")
     p.add_argument("--eval-episodes", type=int, default=None, help="lerobot-eval episodes per method [50; --quick 2]")
     p.add_argument("--latency-repeats", type=int, default=None,
                    help="timed chunks per DMPO method (diffusion: a fifth) [300; --quick 10]")
     p.add_argument("--out", type=Path, default=None, help="output folder [outputs/bench_tasks; --quick outputs/bench_tasks_quick]")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads: OMP_NUM_THREADS of every subprocess and torch.set_num_threads for the latency")
-    p.add_argument("--jobs", type=int, default=1,
+    p.add_argument("--jobs", type=int, default=2,
                    help="training/eval chains run in parallel (each single-threaded); >1 inflates the wall times")
     p.add_argument("--seed", type=int, default=0, help="recording and training seed (eval seed: --eval-seed)")
     p.add_argument("--eval-seed", type=int, default=1000, help="lerobot-eval --seed (same env seeds for every method)")
     p.add_argument("--quick", action="store_true", help="tiny smoke sizes (numbers mean nothing)")
     args = p.parse_args(argv)
-    defaults = {"episodes": (100, 4), "steps": (2000, 20), "batch_size": (64, 8), "eval_episodes": (50, 2),
+    defaults = {"episodes": (100, 4), "steps": (1200, 20), "batch_size": (32, 8), "eval_episodes": (50, 2),
                 "latency_repeats": (300, 10)}
     for name, (full, quick) in defaults.items():
         if getattr(args, name) is None:
@@ -411,16 +413,6 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def write_report(args, rows: list[dict], datasets: dict, meta: dict) -> str:
     from lerobot_dmpo.reporting import plot_bars
 
@@ -429,7 +421,7 @@ def write_report(args, rows: list[dict], datasets: dict, meta: dict) -> str:
     for task in args.tasks:
         tr = [r for r in rows if r["task"] == task]
         plot_bars(args.out / f"success_{task}.png", [METHODS[r["method"]].short for r in tr],
-                  [r["success_rate"] for r in tr], errors=[tuple(r["ci95"]) for r in tr], ylabel="success rate",
+                  [r["success_rate"] for r in tr], errors=[tuple(r["ci95"]) for r in tr], ylabel="success rate", ylim=(0, 1),
                   title=f"{task}: success over {tr[0]['n_episodes']} episodes (95% Wilson CI)")
     data_lines = [f"- {t}: {d['n_episodes_kept']} successful expert episodes of {d['n_episodes_attempted']} "
                   f"({d['n_frames']} frames; expert success {d['expert_success_rate']:.0%})"
@@ -502,13 +494,14 @@ def main(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     meta = {"command": " ".join([os.path.relpath(sys.executable) if not os.path.relpath(sys.executable).startswith("..")
                                  else sys.executable, *sys.argv]),
-            "torch": torch.__version__, "lerobot": __import__("lerobot").__version__, "cpu": cpu_model(),
+            "torch": torch.__version__, "lerobot": __import__("lerobot").__version__, "cpu": reporting.cpu_model(),
             "logical_cpus": os.cpu_count(), "loadavg_start": list(os.getloadavg()),
             "started": time.strftime("%Y-%m-%d %H:%M:%S"), "quick": args.quick}
     say(f"benchmark -> {args.out}  (tasks {args.tasks}, methods {args.methods}, budget {budget_tag(args)})")
 
     datasets, roots = {}, {}
-    runs = sorted({METHODS[m].run for m in args.methods}, key=lambda r: r != "diffusion")  # longest first
+    needed = {METHODS[m].run for m in args.methods}
+    runs = [r for r in ("diffusion", "dmpo", "dmpo_nodisp") if r in needed]  # longest first
     for task in args.tasks:
         roots[task], datasets[task] = ensure_dataset(task, args)
         if "diffusion" in runs:
