@@ -68,6 +68,18 @@ def write_reach_dataset(root: Path, *, n_episodes: int = 12, length: int = 40, i
     return root
 
 
+def resample_path(path: np.ndarray, n: int = 32) -> np.ndarray:
+    """A ``(T, D)`` path re-sampled at ``n`` equally spaced fractions of its duration."""
+    t = np.linspace(0.0, 1.0, len(path))
+    u = np.linspace(0.0, 1.0, n)
+    return np.stack([np.interp(u, t, path[:, k]) for k in range(path.shape[1])], axis=1)
+
+
+def path_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean distance between two time-normalised paths (episodes differ in length)."""
+    return float(np.linalg.norm(resample_path(a) - resample_path(b), axis=1).mean())
+
+
 def run_cli(args: list[str], *, timeout: float = 900) -> subprocess.CompletedProcess:
     """Run a console script of the venv (e.g. ``lerobot-train``); fail with its output on error."""
     cmd = [str(VENV_BIN / args[0]), *args[1:]]

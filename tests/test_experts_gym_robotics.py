@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import path_distance
 
 import lerobot_dmpo.envs.gym_robotics as gr  # registers the Fetch tasks
 from lerobot_dmpo.envs.tasks import TASKS, ScriptedExpert
@@ -34,17 +35,6 @@ def run_episode(env, expert, seed: int, strategy: str | None = None, expert_seed
         if terminated or truncated:
             break
     return np.stack(states), np.stack(actions), success, strategy
-
-
-def resample(path: np.ndarray, n: int = 40) -> np.ndarray:
-    t = np.linspace(0.0, 1.0, len(path))
-    u = np.linspace(0.0, 1.0, n)
-    return np.stack([np.interp(u, t, path[:, i]) for i in range(path.shape[1])], axis=1)
-
-
-def path_distance(a: np.ndarray, b: np.ndarray) -> float:
-    """Mean distance (m) between two time-normalised gripper paths."""
-    return float(np.linalg.norm(resample(a) - resample(b), axis=1).mean())
 
 
 @pytest.fixture(scope="module")

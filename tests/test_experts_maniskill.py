@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import path_distance
 
 pytest.importorskip("mani_skill")
 torch = pytest.importorskip("torch")
@@ -53,17 +54,6 @@ def run_episode(env, expert, seed, strategy=None, rng_seed=0, max_steps=None):
         if terminated or truncated:
             break
     return bool(info["is_success"]), strategy, np.array(tcp), np.array(actions), np.array(states)
-
-
-def _resample(path: np.ndarray, n: int = 32) -> np.ndarray:
-    """Path re-sampled at n equally spaced fractions of its duration (episodes differ in length)."""
-    t = np.linspace(0, 1, len(path))
-    s = np.linspace(0, 1, n)
-    return np.stack([np.interp(s, t, path[:, k]) for k in range(path.shape[1])], axis=1)
-
-
-def path_distance(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.linalg.norm(_resample(a) - _resample(b), axis=1).mean())
 
 
 # ----------------------------------------------------------------------------- registry / import
