@@ -34,7 +34,11 @@ class Args:
     bc_steps: int = 1500  # lerobot-train steps (data loading dominates a step on CPU)
     batch_size: int = 32
     eval_episodes: int = 50  # lerobot-eval episodes per checkpoint
-    ppo_frames: int = 16384  # environment steps of PPO fine-tuning (0: skip the stage)
+    ppo_frames: int = 65536  # environment steps of PPO fine-tuning (0: skip the stage)
+    # dmpo-finetune options (see `dmpo-finetune --help`); wider exploration and small actor steps
+    # were what moved success in our FetchPickAndPlace probes
+    ppo_args: str = ("--num_envs=16 --env_steps_per_batch=2048 --exploration_sigma_min=0.05 "
+                     "--exploration_sigma_max=0.3 --actor_lr=3e-6 --bc_coeff=0.0 --eval_every=8")
     out: str = "outputs/demo"
     seed: int = 0
     threads: int = 1  # torch threads per process (more than 1 thrashes when processes overlap)
@@ -216,7 +220,8 @@ def main() -> None:
         t0 = time.time()
         ppo_dir = out / "ppo"
         run(["dmpo-finetune", f"--checkpoint={bc_ckpt}", f"--task={args.task}", f"--output_dir={ppo_dir}",
-             f"--total_env_steps={args.ppo_frames}", f"--seed={args.seed}", f"--eval_episodes={args.eval_episodes}"],
+             f"--total_env_steps={args.ppo_frames}", f"--seed={args.seed}", f"--eval_episodes={args.eval_episodes}",
+             *args.ppo_args.split()],
             out / "logs" / "ppo.log", threads)
         durations["PPO (dmpo-finetune)"] = time.time() - t0
         t0 = time.time()

@@ -46,22 +46,20 @@ from pathlib import Path
 VENV_BIN = Path(sys.executable).parent
 EVAL_SEED_OFFSET = 1_000_000  # dmpo-finetune evaluates on seeds cfg.seed + 1_000_000 + i
 
-# dmpo-finetune options found by short probes on FetchPickAndPlace-v4 (see the README); any of them
+# dmpo-finetune options found by short probes on FetchReach-v4 / FetchPickAndPlace-v4; any of them
 # can be overridden with --dmpo-arg=--name=value.
 DMPO_DEFAULTS = {
-    "num_envs": 8,
-    "env_steps_per_batch": 4096,
-    "num_epochs": 5,
+    "num_envs": 16,
+    "env_steps_per_batch": 2048,  # 512 decisions of n_action_steps=4 per PPO iteration
+    "num_epochs": 10,
     "minibatch_size": 256,
-    "actor_lr": 3e-5,
+    "actor_lr": 5e-6,  # the one-step chunk policy is very sensitive: 2e-5 gives approx_kl ~1-5
     "critic_lr": 1e-3,
-    "exploration_sigma_min": 0.05,
-    "exploration_sigma_max": 0.3,
-    "target_kl": 0.05,
-    "critic_warmup_iters": 2,
-    "bc_schedule": "exponential",
-    "bc_coeff": 0.05,
-    "bc_rate": 0.9,
+    "exploration_sigma_min": 0.1,
+    "exploration_sigma_max": 0.5,
+    "target_kl": 0.1,
+    "critic_warmup_iters": 3,
+    "bc_coeff": 0.0,
     "gamma": 0.99,
     "gae_lambda": 0.95,
     "reward_scale": 1.0,
@@ -120,7 +118,7 @@ def read_jsonl(path: Path) -> list[dict]:
 
 # ----------------------------------------------------------------------------- Gaussian PPO baseline
 def gaussian_ppo(task: str, total_env_steps: int, *, eval_every_steps: int, eval_episodes: int, eval_seed: int,
-                 seed: int, out: Path, threads: int, num_envs: int = 8, frames_per_batch: int = 2048,
+                 seed: int, out: Path, threads: int, num_envs: int = 16, frames_per_batch: int = 2048,
                  num_epochs: int = 10, minibatch_size: int = 64, lr: float = 3e-4, gamma: float = 0.99,
                  gae_lambda: float = 0.95, clip_epsilon: float = 0.2, entropy_coeff: float = 0.0,
                  max_grad_norm: float = 0.5, norm_steps: int = 1024) -> dict:
@@ -336,11 +334,11 @@ def write_report(out: Path, args: argparse.Namespace, res: dict) -> Path:
 # ----------------------------------------------------------------------------- main
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", default="FetchPickAndPlace-v4", help="task of `dmpo-record --list-tasks`")
-    p.add_argument("--demos", type=int, default=20, help="demonstrations recorded (successful ones kept)")
-    p.add_argument("--bc-steps", type=int, default=1000, help="lerobot-train steps")
+    p.add_argument("--task", default="FetchReach-v4", help="task of `dmpo-record --list-tasks`")
+    p.add_argument("--demos", type=int, default=10, help="demonstrations recorded (successful ones kept)")
+    p.add_argument("--bc-steps", type=int, default=200, help="lerobot-train steps")
     p.add_argument("--bc-batch-size", type=int, default=64)
-    p.add_argument("--ppo-env-steps", type=int, default=150_000, help="env-step budget of each PPO run")
+    p.add_argument("--ppo-env-steps", type=int, default=196_608, help="env-step budget of each PPO run")
     p.add_argument("--eval-episodes", type=int, default=50, help="episodes per evaluation")
     p.add_argument("--eval-every-steps", type=int, default=16_384, help="periodic evaluation interval (env steps)")
     p.add_argument("--out", default="outputs/finetune_evidence")
