@@ -276,7 +276,7 @@ def plot(path: Path, task: str, dmpo_rows: list[dict], gauss_rows: list[dict], b
     if dmpo_rows and "eval_success" in dmpo_rows[0]:
         ax.scatter([0], [100 * dmpo_rows[0]["eval_success"]], marker="*", s=220, color="black", zorder=5,
                    label=f"BC start ({demos} demos), e = 0")
-    x_end = max([r["env_steps"] for r in dmpo_rows + gauss_rows] or [1])
+    x_end = max([r["env_steps"] for r in dmpo_rows] or [1])
     for ev, name, color, x in ((bc_lerobot, "BC", "#55A868", 0), (ft_lerobot, "BC + DMPO-PPO", "#8172B2", x_end)):
         if ev:
             lo, hi = ev["ci95"]
@@ -307,19 +307,21 @@ def write_report(out: Path, args: argparse.Namespace, res: dict) -> Path:
         f"`lerobot-train --policy.type=dmpo` for {args.bc_steps} steps; PPO budget {args.ppo_env_steps} env steps; "
         f"every evaluation on the same {args.eval_episodes} episodes (env seeds {r['eval_seed']}..."
         f"{r['eval_seed'] + args.eval_episodes - 1}). 95% Wilson intervals.", "",
-        "| policy | evaluation | success | 95% CI | successes | PPO env steps | wall time (s) |",
+        "| policy | evaluation | success | 95% CI | successes | env steps | training wall time (s) |",
         "|---|---|---|---|---|---|---|",
-        f"| BC | `lerobot-eval` (e ~ N(0, I)) | {_fmt(r['bc_lerobot'])} | 0 | {r['times']['bc_train']:.0f} (BC) |",
-        f"| BC | deterministic e = 0 | {_fmt(bc_det)} | 0 | |",
+        f"| BC ({args.demos} demos) | `lerobot-eval` (e ~ N(0, I)) | {_fmt(r['bc_lerobot'])} | 0 | "
+        f"{r['times']['bc_train']:.0f} (lerobot-train) |",
+        f"| BC ({args.demos} demos) | deterministic e = 0 | {_fmt(bc_det)} | 0 | |",
         f"| BC + DMPO-PPO | `lerobot-eval` (e ~ N(0, I)) | {_fmt(r['ppo_lerobot'])} | {r['ppo_env_steps']} | "
-        f"{r['times']['dmpo_finetune']:.0f} (PPO) |",
+        f"{r['times']['dmpo_finetune']:.0f} (dmpo-finetune) |",
         f"| BC + DMPO-PPO | deterministic e = 0 | {_fmt(ft_det)} | {r['ppo_env_steps']} | |",
         f"| Gaussian PPO from scratch | mean action | {_fmt(g)} | {g['env_steps']} | {g['seconds']:.0f} |",
         "",
         f"Change from fine-tuning: **{100 * (r['ppo_lerobot']['success_rate'] - r['bc_lerobot']['success_rate']):+.1f} "
         f"points** with `lerobot-eval`, {100 * (ft_det['success_rate'] - bc_det['success_rate']):+.1f} points "
         "deterministic.", "",
-        "Wall time per stage (s): " + ", ".join(f"{k} {v:.0f}" for k, v in r["times"].items()) + ".", "",
+        "Wall time per stage (s, periodic evaluations included): "
+        + ", ".join(f"{k} {v:.0f}" for k, v in r["times"].items()) + ".", "",
         "![curve](evidence.png)", "",
         "dmpo-finetune options: `" + " ".join(r["dmpo_args"]) + "`", "",
         "Env steps of DMPO count decisions x n_action_steps (an upper bound: a chunk cut short by the end of "
@@ -334,11 +336,11 @@ def write_report(out: Path, args: argparse.Namespace, res: dict) -> Path:
 # ----------------------------------------------------------------------------- main
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", default="FetchReach-v4", help="task of `dmpo-record --list-tasks`")
-    p.add_argument("--demos", type=int, default=10, help="demonstrations recorded (successful ones kept)")
-    p.add_argument("--bc-steps", type=int, default=200, help="lerobot-train steps")
+    p.add_argument("--task", default="FetchPickAndPlace-v4", help="task of `dmpo-record --list-tasks`")
+    p.add_argument("--demos", type=int, default=50, help="demonstrations recorded (successful ones kept)")
+    p.add_argument("--bc-steps", type=int, default=1000, help="lerobot-train steps")
     p.add_argument("--bc-batch-size", type=int, default=64)
-    p.add_argument("--ppo-env-steps", type=int, default=196_608, help="env-step budget of each PPO run")
+    p.add_argument("--ppo-env-steps", type=int, default=245_760, help="env-step budget of each PPO run")
     p.add_argument("--eval-episodes", type=int, default=50, help="episodes per evaluation")
     p.add_argument("--eval-every-steps", type=int, default=16_384, help="periodic evaluation interval (env steps)")
     p.add_argument("--out", default="outputs/finetune_evidence")
