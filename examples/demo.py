@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -63,35 +62,19 @@ def _suite(task: str) -> str:
     return get_task(task).suite
 
 
-def run(cmd: list[str], log: Path, env_extra: dict | None = None) -> str:
-    """Run a CLI of the venv, streaming its output to the console and to ``log``; raise on failure."""
-    import os
+def run(cmd: list[str], log: Path, threads: int) -> str:
+    """Run a CLI of the venv, streaming its output to the console and to ``log``; returns the output."""
+    from lerobot_dmpo.reporting import run_logged
 
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", **(env_extra or {})}
-    exe = VENV_BIN / cmd[0]
-    full = [str(exe) if exe.exists() else cmd[0], *cmd[1:]]
-    print(f"\n$ {' '.join(full)}", flush=True)
-    chunks = []
-    with open(log, "w") as f, subprocess.Popen(full, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                               text=True, bufsize=1) as proc:
-        for line in proc.stdout:
-            sys.stdout.write(line)
-            f.write(line)
-            chunks.append(line)
-    if proc.returncode != 0:
-        raise SystemExit(f"step failed ({proc.returncode}): {' '.join(full)}; see {log}")
-    return "".join(chunks)
+    run_logged(cmd, log, threads=threads, echo=True)
+    return log.read_text(errors="replace")
 
 
 def lerobot_eval(ckpt: Path, args: Args, out: Path, log: Path) -> dict:
-    from lerobot_dmpo.reporting import read_eval_info
+    from lerobot_dmpo import reporting
 
-    run([
-        "lerobot-eval", f"--policy.path={ckpt}", f"--env.type={_suite(args.task)}", f"--env.task={args.task}",
-        f"--eval.n_episodes={args.eval_episodes}", "--eval.batch_size=1", "--policy.device=cpu",
-        f"--output_dir={out}", f"--seed={args.seed}",
-    ], log, {"OMP_NUM_THREADS": str(args.threads)})
-    return read_eval_info(out)
+    return reporting.lerobot_eval(ckpt, suite=_suite(args.task), task=args.task, n_episodes=args.eval_episodes,
+                                  seed=args.seed, out=out, log=log, threads=args.threads, echo=True)
 
 
 def measure_latency(ckpt: Path, threads: int, repeats: int = 50) -> dict[str, float]:
@@ -177,20 +160,17 @@ def write_report(out: Path, args: Args, train_rows: list[dict], evals: dict[str,
 
 def main() -> None:
     args = _parse()
-    out = Path(args.out).resolve()
-    if out.exists():
-        if not args.overwrite:
-            raise SystemExit(f"{out} exists; pass --overwrite to replace it or choose another --out")
-        shutil.rmtree(out)
-    (out / "logs").mkdir(parents=True)
+    from lerobot_dmpo.reporting import prepare_output_dir
+
+    out = prepare_output_dir(args.out, args.overwrite)
     suite = _suite(args.task)  # fails early with the list of tasks if the name is unknown
     durations: dict[str, float] = {}
-    threads = {"OMP_NUM_THREADS": str(args.threads)}
+    threads = args.threads
 
     t0 = time.time()
     data = out / "data"
     run(["dmpo-record", "--task", args.task, "--root", str(data), "--n-episodes", str(args.episodes),
-         "--seed", str(args.seed), "--only-success"], out / "logs" / "record.log")
+         "--seed", str(args.seed), "--only-success"], out / "logs" / "record.log", threads)
     record_info = {}
     meta = data / "meta" / "dmpo_record.json"
     if meta.exists():

@@ -1,11 +1,17 @@
-"""Small helpers shared by the demo job and the benchmarks: log parsing, intervals, plots."""
+"""Small helpers shared by the demo job and the benchmarks: running the CLIs, log parsing,
+intervals, plots."""
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import platform
 import re
+import shutil
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 _TRAIN_LINE = re.compile(r"\bstep:(\d+[KMB]?)\s.*?\bloss:([0-9.eE+-]+)")
@@ -128,3 +134,75 @@ def plot_bars(path: Path, labels: list[str], values: list[float], *, ylabel: str
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+# ----------------------------------------------------------------------------- running the CLIs
+def prepare_output_dir(out: str | os.PathLike, overwrite: bool) -> Path:
+    """Absolute ``out`` with an empty ``logs/`` in it; an existing ``out`` is kept unless ``overwrite``."""
+    out = Path(out).resolve()
+    if out.exists():
+        if not overwrite:
+            raise SystemExit(f"{out} exists; pass --overwrite to replace it or choose another --out")
+        shutil.rmtree(out)
+    (out / "logs").mkdir(parents=True)
+    return out
+
+
+def cli_env(threads: int, *, progress: bool = False) -> dict[str, str]:
+    """Environment of a pipeline step: offline Hub, no wandb, ``threads`` BLAS/OpenMP threads (on 2
+    cores two unpinned torch processes thrash), tqdm bars only when ``progress``."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "OMP_NUM_THREADS": str(threads),
+           "MKL_NUM_THREADS": str(threads), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+           "PYTHONUNBUFFERED": "1"}
+    if not progress:
+        env["TQDM_DISABLE"] = "1"
+    return env
+
+
+def run_logged(cmd: list[str], log: str | os.PathLike, *, threads: int, echo: bool = False,
+               verbose: bool = True) -> float:
+    """Run ``cmd`` (a console script of this venv, or any command) with its output in ``log``, also on
+    stdout when ``echo``; returns the wall time in seconds and raises ``RuntimeError`` with the log's
+    last lines when the command fails. ``verbose`` prints the command and its time."""
+    log = Path(log)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    exe = Path(sys.executable).parent / cmd[0]
+    full = [str(exe) if exe.exists() else cmd[0], *cmd[1:]]
+    if verbose:
+        print(f"$ {' '.join(full)}\n  (log: {log})", flush=True)
+    t0 = time.perf_counter()
+    with open(log, "w") as f:
+        f.write("$ " + " ".join(full) + "\n\n")
+        f.flush()
+        if echo:
+            with subprocess.Popen(full, env=cli_env(threads, progress=True), stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True, bufsize=1) as proc:
+                for line in proc.stdout:
+                    sys.stdout.write(line)
+                    f.write(line)
+            rc = proc.returncode
+        else:
+            rc = subprocess.run(full, env=cli_env(threads), stdout=f, stderr=subprocess.STDOUT).returncode
+    seconds = time.perf_counter() - t0
+    if rc != 0:
+        tail = "".join(log.read_text(errors="replace").splitlines(keepends=True)[-30:])
+        raise RuntimeError(f"step failed ({rc}) after {seconds:.0f} s: {' '.join(full)}\n"
+                           f"--- last lines of {log} ---\n{tail}")
+    if verbose:
+        print(f"  done in {seconds:.0f} s", flush=True)
+    return seconds
+
+
+def lerobot_eval(ckpt: str | os.PathLike, *, suite: str, task: str, n_episodes: int, seed: int,
+                 out: str | os.PathLike, log: str | os.PathLike, threads: int, echo: bool = False) -> dict:
+    """Run ``lerobot-eval`` on a checkpoint (CPU, one env) and return :func:`read_eval_info` plus
+    ``seconds`` and ``successes``."""
+    seconds = run_logged([
+        "lerobot-eval", f"--policy.path={ckpt}", f"--env.type={suite}", f"--env.task={task}",
+        f"--eval.n_episodes={n_episodes}", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}",
+        f"--seed={seed}",
+    ], log, threads=threads, echo=echo)
+    info = read_eval_info(Path(out))
+    info["seconds"] = seconds
+    info["successes"] = round(info["success_rate"] * info["n_episodes"])
+    return info

@@ -103,9 +103,15 @@ def test_resume_continues_from_last_checkpoint(tmp_path):
     (out / "checkpoints" / ".tmp_000003").mkdir()
     (out / "checkpoints" / ".tmp_000003" / "partial").write_text("x")
     assert (out / "checkpoints" / "last").resolve().name == "000002"
+    with open(out / "metrics.jsonl", "a") as f:  # iteration 3 was logged before the interruption
+        f.write(json.dumps({"iteration": 3, "env_steps": 192, "approx_kl": 9.9}) + "\n")
     main(["--resume=true", f"--output_dir={out}", "--total_env_steps=256"])  # saved options + override
     summary = json.loads((out / "summary.json").read_text())
     assert summary["iteration"] == 4 and summary["env_steps"] == 256
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows if "approx_kl" in r] == [1, 2, 3, 4]  # iteration 3 once, re-run
+    assert all(r["approx_kl"] != 9.9 for r in rows if "approx_kl" in r)
+    assert sum(1 for r in rows if r.get("final")) == 1
     state2 = torch.load(out / "checkpoints" / "last" / "training_state.pt", weights_only=False)
     # the frozen BC reference survives the resume; the BC schedule kept counting (3 actor iterations)
     bc = load_file(ckpt / "model.safetensors")
@@ -121,6 +127,9 @@ def test_resume_without_checkpoint_and_missing_checkpoint_fail(tmp_path):
         run(FinetuneConfig(task="toy_reach", output_dir=str(tmp_path / "o"), resume=True))
     with pytest.raises(ValueError, match="--checkpoint is required"):
         run(FinetuneConfig(task="toy_reach", output_dir=str(tmp_path / "o")))
+    ckpt = _save_tiny_checkpoint(tmp_path / "bc" / "pretrained_model")
+    with pytest.raises(ValueError, match="--task is required: one of .*PickCube-v1"):
+        run(FinetuneConfig(checkpoint=str(ckpt), output_dir=str(tmp_path / "o")))
 
 
 @pytest.mark.integration

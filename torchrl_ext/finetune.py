@@ -50,7 +50,7 @@ class FinetuneConfig:
     """Options of ``dmpo-finetune`` (``--name=value`` on the command line)."""
 
     checkpoint: str = ""  # BC checkpoint: a pretrained_model/ folder or a Hub repo id
-    task: str = "toy_reach"  # registry task (lerobot_dmpo.envs.tasks) or "toy_reach"
+    task: str = ""  # registry task (lerobot_dmpo.envs.tasks: PickCube-v1, FetchPickAndPlace-v4, ...) or "toy_reach"
     output_dir: str = "outputs/dmpo_finetune"
     resume: bool = False
     seed: int = 0
@@ -204,6 +204,19 @@ def plot_curve(metrics_file: Path, out_png: Path) -> None:
 
 
 # ----------------------------------------------------------------------------- training
+def _truncate_metrics(metrics_file: Path, iteration: int) -> None:
+    """Drop the rows logged after the checkpoint a run resumes from (and the old final row), so
+    the iterations that are run again do not appear twice."""
+    keep = []
+    for line in metrics_file.read_text().splitlines():
+        row = json.loads(line)
+        if row.get("iteration", 0) <= iteration and not row.get("final"):
+            keep.append(line)
+    tmp = metrics_file.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(line + "\n" for line in keep))
+    os.replace(tmp, metrics_file)
+
+
 def _build(cfg: FinetuneConfig, checkpoint: str, init_from_ema: bool):
     from torchrl.objectives.value import GAE
 
@@ -258,6 +271,10 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     else:
         if not cfg.checkpoint:
             raise ValueError("--checkpoint is required (a dmpo pretrained_model/ folder or Hub id)")
+        if not cfg.task:
+            from lerobot_dmpo.envs.tasks import list_tasks
+
+            raise ValueError(f"--task is required: one of {list_tasks()} or 'toy_reach' (no simulator)")
         if last.exists():
             raise FileExistsError(
                 f"{out_dir} already holds a fine-tuning run; pass --resume=true to continue it or choose "
@@ -285,6 +302,8 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     num_minibatches = max(1, frames_per_batch // minibatch)
     remaining = cfg.total_env_steps - env_steps
     metrics_file = out_dir / "metrics.jsonl"
+    if state is not None and metrics_file.is_file():
+        _truncate_metrics(metrics_file, iteration)
 
     def log(row: dict[str, Any]) -> None:
         with open(metrics_file, "a") as f:

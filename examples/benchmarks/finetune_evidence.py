@@ -29,6 +29,12 @@ observation normalisation.
 
     .venv/bin/python examples/benchmarks/finetune_evidence.py --out outputs/finetune_evidence
     .venv/bin/python examples/benchmarks/finetune_evidence.py --quick --out /tmp/evidence_smoke
+
+Defaults (FetchPickAndPlace-v4, 50 demos, 1000 BC steps, 409,600 PPO env steps, 50 eval episodes)
+take about an hour on 2 CPU cores with 1 thread per stage: BC ~4 min, dmpo-finetune ~20 min,
+Gaussian PPO ~25 min (its 10 epochs x 32 minibatches per 2048 steps dominate). Measured:
+``lerobot-eval`` success 28% -> 64% after fine-tuning, e = 0 24% -> 66%, Gaussian PPO from scratch
+see ``evidence.md``.
 """
 
 from __future__ import annotations
@@ -36,14 +42,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-VENV_BIN = Path(sys.executable).parent
+from lerobot_dmpo.reporting import lerobot_eval, prepare_output_dir, run_logged
+
 EVAL_SEED_OFFSET = 1_000_000  # dmpo-finetune evaluates on seeds cfg.seed + 1_000_000 + i
 
 # dmpo-finetune options found by short probes on FetchReach-v4 / FetchPickAndPlace-v4; any of them
@@ -69,42 +73,6 @@ QUICK = {"demos": 2, "bc_steps": 20, "ppo_env_steps": 1024, "eval_episodes": 3, 
 
 
 # ----------------------------------------------------------------------------- helpers
-def _env(threads: int) -> dict[str, str]:
-    return {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "OMP_NUM_THREADS": str(threads),
-            "MKL_NUM_THREADS": str(threads), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-            "TQDM_DISABLE": "1", "PYTHONUNBUFFERED": "1"}
-
-
-def run_cli(cmd: list[str], log: Path, threads: int) -> float:
-    """Run a console script of the venv with its output in ``log``; returns the wall time, raises on failure."""
-    exe = VENV_BIN / cmd[0]
-    full = [str(exe) if exe.exists() else cmd[0], *cmd[1:]]
-    print(f"$ {' '.join(full)}\n  (log: {log})", flush=True)
-    t0 = time.perf_counter()
-    with open(log, "w") as f:
-        proc = subprocess.run(full, env=_env(threads), stdout=f, stderr=subprocess.STDOUT, check=False)
-    seconds = time.perf_counter() - t0
-    if proc.returncode != 0:
-        tail = "".join(log.read_text(errors="replace").splitlines(keepends=True)[-30:])
-        raise SystemExit(f"step failed ({proc.returncode}) after {seconds:.0f}s: {' '.join(full)}\n{tail}")
-    print(f"  done in {seconds:.0f}s", flush=True)
-    return seconds
-
-
-def lerobot_eval(ckpt: Path, suite: str, task: str, n: int, seed: int, out: Path, log: Path, threads: int) -> dict:
-    from lerobot_dmpo.reporting import read_eval_info
-
-    seconds = run_cli([
-        "lerobot-eval", f"--policy.path={ckpt}", f"--env.type={suite}", f"--env.task={task}",
-        f"--eval.n_episodes={n}", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}",
-        f"--seed={seed}",
-    ], log, threads)
-    info = read_eval_info(out)
-    info["seconds"] = seconds
-    info["successes"] = round(info["success_rate"] * info["n_episodes"])
-    return info
-
-
 def rate_with_ci(successes: int, n: int) -> dict:
     from lerobot_dmpo.reporting import wilson_interval
 
@@ -340,9 +308,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--demos", type=int, default=50, help="demonstrations recorded (successful ones kept)")
     p.add_argument("--bc-steps", type=int, default=1000, help="lerobot-train steps")
     p.add_argument("--bc-batch-size", type=int, default=64)
-    p.add_argument("--ppo-env-steps", type=int, default=245_760, help="env-step budget of each PPO run")
+    p.add_argument("--ppo-env-steps", type=int, default=409_600, help="env-step budget of each PPO run")
     p.add_argument("--eval-episodes", type=int, default=50, help="episodes per evaluation")
-    p.add_argument("--eval-every-steps", type=int, default=16_384, help="periodic evaluation interval (env steps)")
+    p.add_argument("--eval-every-steps", type=int, default=32_768, help="periodic evaluation interval (env steps)")
     p.add_argument("--out", default="outputs/finetune_evidence")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch / OMP threads of every stage")
@@ -363,12 +331,7 @@ def main(argv: list[str] | None = None) -> dict:
     from lerobot_dmpo.envs.tasks import get_task
 
     spec = get_task(args.task)
-    out = Path(args.out).resolve()
-    if out.exists():
-        if not args.overwrite:
-            raise SystemExit(f"{out} exists; pass --overwrite or choose another --out")
-        shutil.rmtree(out)
-    (out / "logs").mkdir(parents=True)
+    out = prepare_output_dir(args.out, args.overwrite)
     t_total = time.perf_counter()
     times: dict[str, float] = {}
     eval_seed = args.seed + EVAL_SEED_OFFSET
@@ -376,25 +339,26 @@ def main(argv: list[str] | None = None) -> dict:
 
     # 1. demonstrations
     data = out / "data"
-    times["record"] = run_cli(["dmpo-record", "--task", args.task, "--root", str(data), "--n-episodes",
+    times["record"] = run_logged(["dmpo-record", "--task", args.task, "--root", str(data), "--n-episodes",
                                str(args.demos), "--seed", str(args.seed), "--only-success", "--no-progress"],
-                              out / "logs" / "record.log", args.threads)
+                              out / "logs" / "record.log", threads=args.threads)
     record_info = json.loads((data / "meta" / "dmpo_record.json").read_text())
 
     # 2. BC with lerobot-train
     bc_dir = out / "bc"
-    times["bc_train"] = run_cli([
+    times["bc_train"] = run_logged([
         "lerobot-train", "--policy.type=dmpo", "--policy.device=cpu", "--policy.push_to_hub=false",
         f"--dataset.repo_id=local/{data.name}", f"--dataset.root={data}", f"--output_dir={bc_dir}",
         f"--steps={args.bc_steps}", f"--batch_size={args.bc_batch_size}", f"--save_freq={args.bc_steps}",
         f"--log_freq={max(1, args.bc_steps // 10)}", "--num_workers=0", "--env_eval_freq=0",
         "--wandb.enable=false", f"--seed={args.seed}",
-    ], out / "logs" / "bc_train.log", args.threads)
+    ], out / "logs" / "bc_train.log", threads=args.threads)
     bc_ckpt = bc_dir / "checkpoints" / "last" / "pretrained_model"
 
     # 3. BC evaluated by lerobot-eval
-    bc_lerobot = lerobot_eval(bc_ckpt, spec.suite, args.task, args.eval_episodes, eval_seed, out / "eval_bc",
-                              out / "logs" / "eval_bc.log", args.threads)
+    bc_lerobot = lerobot_eval(bc_ckpt, suite=spec.suite, task=args.task, n_episodes=args.eval_episodes,
+                              seed=eval_seed, out=out / "eval_bc", log=out / "logs" / "eval_bc.log",
+                              threads=args.threads)
     times["eval_bc"] = bc_lerobot["seconds"]
     print(f"  BC lerobot-eval success {bc_lerobot['success_rate']:.1%}", flush=True)
 
@@ -408,11 +372,11 @@ def main(argv: list[str] | None = None) -> dict:
     opts["eval_every"] = max(1, round(args.eval_every_steps / steps_per_batch))
     opts["save_every"] = 0
     dmpo_args = [f"--{k}={v}" for k, v in opts.items()] + list(args.dmpo_arg)
-    times["dmpo_finetune"] = run_cli([
+    times["dmpo_finetune"] = run_logged([
         "dmpo-finetune", f"--checkpoint={bc_ckpt}", f"--task={args.task}", f"--output_dir={ppo_dir}",
         f"--total_env_steps={args.ppo_env_steps}", f"--seed={args.seed}", f"--torch_threads={args.threads}",
         "--progress=false", *dmpo_args,
-    ], out / "logs" / "dmpo_finetune.log", args.threads)
+    ], out / "logs" / "dmpo_finetune.log", threads=args.threads)
     summary = json.loads((ppo_dir / "summary.json").read_text())
     dmpo_rows = read_jsonl(ppo_dir / "metrics.jsonl")
     ft_ckpt = Path(summary["checkpoint"])
@@ -421,8 +385,9 @@ def main(argv: list[str] | None = None) -> dict:
     ppo_det = rate_with_ci(round(summary["final_eval"]["eval_success"] * n), n)
 
     # 5. fine-tuned checkpoint evaluated by lerobot-eval
-    ppo_lerobot = lerobot_eval(ft_ckpt, spec.suite, args.task, n, eval_seed, out / "eval_dmpo_ppo",
-                               out / "logs" / "eval_dmpo_ppo.log", args.threads)
+    ppo_lerobot = lerobot_eval(ft_ckpt, suite=spec.suite, task=args.task, n_episodes=n, seed=eval_seed,
+                               out=out / "eval_dmpo_ppo", log=out / "logs" / "eval_dmpo_ppo.log",
+                               threads=args.threads)
     times["eval_dmpo_ppo"] = ppo_lerobot["seconds"]
     print(f"  BC+PPO lerobot-eval success {ppo_lerobot['success_rate']:.1%}", flush=True)
 

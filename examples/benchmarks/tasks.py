@@ -49,7 +49,6 @@ import json
 import math
 import os
 import shutil
-import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -175,25 +174,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 # -- subprocesses --------------------------------------------------------------------------------
 
 
-def sub_env(threads: int) -> dict[str, str]:
-    return {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "OMP_NUM_THREADS": str(threads),
-            "MKL_NUM_THREADS": str(threads), "PYTHONUNBUFFERED": "1"}
-
-
 def run_logged(cmd: list[str], log: Path, threads: int) -> float:
-    """Run ``cmd`` (a venv console script or a full command) with output to ``log``; seconds taken."""
-    exe = VENV_BIN / cmd[0]
-    full = [str(exe) if exe.exists() else cmd[0], *cmd[1:]]
-    log.parent.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    with open(log, "w") as f:
-        f.write("$ " + " ".join(full) + "\n\n")
-        f.flush()
-        rc = subprocess.run(full, env=sub_env(threads), stdout=f, stderr=subprocess.STDOUT).returncode
-    if rc != 0:
-        tail = "".join(log.read_text(errors="replace").splitlines(keepends=True)[-25:])
-        raise RuntimeError(f"command failed ({rc}): {' '.join(full)}\n--- last lines of {log} ---\n{tail}")
-    return time.perf_counter() - t0
+    return reporting.run_logged(cmd, log, threads=threads, verbose=False)
 
 
 def say(msg: str) -> None:
@@ -486,7 +468,7 @@ def _json_default(x):
 
 def main(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
-    os.environ.update({k: v for k, v in sub_env(args.threads).items() if k != "PYTHONUNBUFFERED"})
+    os.environ.update({k: v for k, v in reporting.cli_env(args.threads).items() if k != "PYTHONUNBUFFERED"})
     import torch
 
     torch.set_num_threads(args.threads)
