@@ -99,15 +99,15 @@ class DMPOConfig(PreTrainedConfig):
     image_embed_dim: int = 128
     random_shift_pad: int = 4
 
-    # MeanFlow objective
-    time_sampler: str = "logit_normal"
-    logit_normal_mean: float = -0.4
-    logit_normal_std: float = 1.0
-    flow_ratio: float = 0.5
-    target_method: str = "jvp"
-    fd_eps: float = 1e-3
-    adaptive_loss_p: float = 0.5
-    adaptive_loss_c: float = 1e-3
+    # MeanFlow objective (defaults are the maths module's, documented in MeanFlowLossConfig)
+    time_sampler: str = MeanFlowLossConfig.time_sampler
+    logit_normal_mean: float = MeanFlowLossConfig.logit_normal_mean
+    logit_normal_std: float = MeanFlowLossConfig.logit_normal_std
+    flow_ratio: float = MeanFlowLossConfig.flow_ratio
+    target_method: str = MeanFlowLossConfig.target_method
+    fd_eps: float = MeanFlowLossConfig.fd_eps
+    adaptive_loss_p: float = MeanFlowLossConfig.adaptive_p
+    adaptive_loss_c: float = MeanFlowLossConfig.adaptive_c
 
     # Inference
     num_inference_steps: int = 1
