@@ -31,10 +31,9 @@ observation normalisation.
     .venv/bin/python examples/benchmarks/finetune_evidence.py --quick --out /tmp/evidence_smoke
 
 Defaults (FetchPickAndPlace-v4, 50 demos, 1000 BC steps, 409,600 PPO env steps, 50 eval episodes)
-take about an hour on 2 CPU cores with 1 thread per stage: BC ~4 min, dmpo-finetune ~20 min,
-Gaussian PPO ~25 min (its 10 epochs x 32 minibatches per 2048 steps dominate). Measured:
-``lerobot-eval`` success 28% -> 64% after fine-tuning, e = 0 24% -> 66%, Gaussian PPO from scratch
-see ``evidence.md``.
+take about 43 min on 2 CPU cores with 1 thread per stage: BC ~4 min, dmpo-finetune ~18 min,
+Gaussian PPO ~20 min (its 10 epochs x 32 minibatches per 2048 steps dominate). The measured
+numbers are in ``examples/benchmarks/results/finetune_evidence.md``.
 """
 
 from __future__ import annotations
