@@ -29,15 +29,14 @@ class Args:
     """Sizes of the demo run (defaults fit ~15 minutes on a 2-core CPU machine)."""
 
     task: str = "FetchPickAndPlace-v4"  # any task of `dmpo-record --list-tasks`
-    episodes: int = 100  # expert demonstrations recorded
-    bc_steps: int = 1500  # lerobot-train steps (data loading dominates a step on CPU)
-    batch_size: int = 32
+    episodes: int = 50  # expert demonstrations recorded (few, so that BC is clearly imperfect)
+    bc_steps: int = 1000  # lerobot-train steps (data loading dominates a step on CPU)
+    batch_size: int = 64
     eval_episodes: int = 50  # lerobot-eval episodes per checkpoint
-    ppo_frames: int = 65536  # environment steps of PPO fine-tuning (0: skip the stage)
-    # dmpo-finetune options (see `dmpo-finetune --help`); wider exploration and small actor steps
-    # were what moved success in our FetchPickAndPlace probes
-    ppo_args: str = ("--num_envs=16 --env_steps_per_batch=2048 --exploration_sigma_min=0.05 "
-                     "--exploration_sigma_max=0.3 --actor_lr=3e-6 --bc_coeff=0.0 --eval_every=8")
+    ppo_frames: int = 163840  # environment steps of PPO fine-tuning (0: skip the stage)
+    # extra dmpo-finetune options (see `dmpo-finetune --help`; its defaults are the settings of
+    # examples/benchmarks/finetune_evidence.py): no BC regulariser, an evaluation every 16 iterations
+    ppo_args: str = "--env_steps_per_batch=2048 --bc_coeff=0.0 --eval_every=16"
     out: str = "outputs/demo"
     seed: int = 0
     threads: int = 1  # torch threads per process (more than 1 thrashes when processes overlap)

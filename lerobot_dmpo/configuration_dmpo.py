@@ -126,8 +126,8 @@ class DMPOConfig(PreTrainedConfig):
     ema_warmup: int = 10
 
     # PPO fine-tuning exploration noise (used by torchrl_ext)
-    exploration_sigma_min: float = 0.01
-    exploration_sigma_max: float = 0.2
+    exploration_sigma_min: float = 0.1  # [0.01, 0.2] did not move FetchPickAndPlace in our PPO probes
+    exploration_sigma_max: float = 0.5
 
     # Training presets
     optimizer_lr: float = 3e-4

@@ -171,15 +171,16 @@ def run_logged(cmd: list[str], log: str | os.PathLike, *, threads: int, echo: bo
     if verbose:
         print(f"$ {' '.join(full)}\n  (log: {log})", flush=True)
     t0 = time.perf_counter()
-    with open(log, "w") as f:
-        f.write("$ " + " ".join(full) + "\n\n")
+    with open(log, "wb") as f:
+        f.write(("$ " + " ".join(full) + "\n\n").encode())
         f.flush()
-        if echo:
+        if echo:  # raw bytes, so progress bars redraw in place ("\r") instead of one line per update
             with subprocess.Popen(full, env=cli_env(threads, progress=True), stdout=subprocess.PIPE,
-                                  stderr=subprocess.STDOUT, text=True, bufsize=1) as proc:
-                for line in proc.stdout:
-                    sys.stdout.write(line)
-                    f.write(line)
+                                  stderr=subprocess.STDOUT) as proc:
+                for chunk in iter(lambda: proc.stdout.read1(65536), b""):
+                    sys.stdout.buffer.write(chunk)
+                    sys.stdout.flush()
+                    f.write(chunk)
             rc = proc.returncode
         else:
             rc = subprocess.run(full, env=cli_env(threads), stdout=f, stderr=subprocess.STDOUT).returncode

@@ -58,7 +58,7 @@ class FinetuneConfig:
     torch_threads: int = 1
 
     # environments
-    num_envs: int = 8
+    num_envs: int = 16
     parallel: bool = False  # ParallelEnv (processes) instead of SerialEnv
     max_episode_steps: int | None = None  # default: the task's
     num_inference_steps: int | None = None  # sampler steps K (default: the checkpoint's)
@@ -68,9 +68,9 @@ class FinetuneConfig:
     # PPO
     total_env_steps: int = 100_000
     env_steps_per_batch: int = 2048  # env steps collected per iteration (all envs together)
-    num_epochs: int = 5
+    num_epochs: int = 10
     minibatch_size: int = 256  # decisions (macro steps) per minibatch
-    actor_lr: float = 1e-5  # small: with sigma ~0.05 one Adam step at 1e-4 already moves KL by ~1
+    actor_lr: float = 5e-6  # small: one Adam step at 1e-4 already moves the KL far past the target
     critic_lr: float = 1e-3
     gamma: float = 0.99  # per env step
     gae_lambda: float = 0.95
@@ -79,9 +79,9 @@ class FinetuneConfig:
     loss_critic_type: str = "l2"
     normalize_advantage: bool = True
     reward_scale: float = 1.0
-    target_kl: float | None = 0.05  # stop the epochs once approx_kl > 1.5 * target_kl
+    target_kl: float | None = 0.1  # stop the epochs once approx_kl > 1.5 * target_kl
     max_grad_norm: float = 1.0
-    critic_warmup_iters: int = 2
+    critic_warmup_iters: int = 3
 
     # regularisers
     bc_schedule: str = "exponential"  # constant | linear | exponential
@@ -185,19 +185,22 @@ def plot_curve(metrics_file: Path, out_png: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     rows = [json.loads(line) for line in metrics_file.read_text().splitlines() if line.strip()]
-    rows = [r for r in rows if "eval_success" in r]
-    if not rows:
+    by_step = {r["env_steps"]: r for r in rows if "eval_success" in r}  # the final eval may repeat the last
+    if not by_step:
         return
-    x = [r["env_steps"] for r in rows]
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
-    ax[0].plot(x, [100 * r["eval_success"] for r in rows], marker="o")
+    x = sorted(by_step)
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
+    ax[0].plot(x, [100 * by_step[k]["eval_success"] for k in x], marker="o")
     ax[0].set(xlabel="env steps", ylabel="eval success (%)", ylim=(-2, 102))
-    ax[1].plot(x, [r["eval_return"] for r in rows], marker="o")
+    ax[1].plot(x, [by_step[k]["eval_return"] for k in x], marker="o")
     ax[1].set(xlabel="env steps", ylabel="eval return")
     for a in ax:
         a.grid(alpha=0.3)
+        a.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v / 1000:g}k" if v else "0"))
+    fig.suptitle("dmpo-finetune: deterministic evaluation (e = 0, no exploration noise)", fontsize=10)
     fig.tight_layout()
     fig.savefig(out_png, dpi=120)
     plt.close(fig)
