@@ -168,6 +168,22 @@ class DMPOPolicy(PreTrainedPolicy):
         self.reset()
 
     # -- LeRobot API -------------------------------------------------------------------------
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        """LeRobot's loader, strict (every weight of this config must be in the file, no silent
+        partial load), with errors that name the file."""
+        from safetensors import SafetensorError
+
+        try:
+            return super()._load_as_safetensor(model, model_file, map_location, True)
+        except SafetensorError as e:
+            raise ValueError(
+                f"{model_file} is not a readable safetensors file ({e}): the checkpoint is corrupted or "
+                "incomplete; save or download it again"
+            ) from e
+        except RuntimeError as e:
+            raise ValueError(f"the weights in {model_file} do not fit its dmpo config: {e}") from e
+
     def get_optim_params(self):
         return self.model.parameters()
 

@@ -170,5 +170,22 @@ def test_corrupted_checkpoint_raises(tmp_path):
     policy.save_pretrained(tmp_path)
     weights = tmp_path / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
-    with pytest.raises(Exception, match="(?i)safetensor|header|deserializ|incomplete|invalid"):
+    with pytest.raises(ValueError, match="model.safetensors is not a readable safetensors file.*corrupted"):
+        DMPOPolicy.from_pretrained(tmp_path)
+
+
+def test_checkpoint_with_missing_or_misshaped_weights_raises(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    policy = DMPOPolicy(_cfg())
+    policy.save_pretrained(tmp_path)
+    weights = tmp_path / "model.safetensors"
+    tensors = load_file(weights)
+    dropped = sorted(k for k in tensors if k.startswith("model."))[0]
+    save_file({k: v for k, v in tensors.items() if k != dropped}, weights)
+    with pytest.raises(ValueError, match=f"(?s)do not fit its dmpo config.*Missing key.*{dropped.replace('.', '[.]')}"):
+        DMPOPolicy.from_pretrained(tmp_path)  # LeRobot alone would only log the missing key
+    tensors[dropped] = torch.zeros(*tensors[dropped].shape, 3)
+    save_file(tensors, weights)
+    with pytest.raises(ValueError, match="(?s)do not fit its dmpo config.*size mismatch"):
         DMPOPolicy.from_pretrained(tmp_path)

@@ -122,6 +122,17 @@ def test_resume_continues_from_last_checkpoint(tmp_path):
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000001", "000002", "000003", "000004", "last"]
 
 
+def test_resume_from_damaged_training_state_names_the_file(tmp_path):
+    ckpt = _save_tiny_checkpoint(tmp_path / "bc" / "pretrained_model")
+    out = tmp_path / "out"
+    run(_cfg(ckpt, out, num_envs=2, env_steps_per_batch=64, minibatch_size=16, num_epochs=1, eval_episodes=1,
+             total_env_steps=64))
+    state_file = out / "checkpoints" / "last" / "training_state.pt"
+    state_file.write_bytes(state_file.read_bytes()[:100])
+    with pytest.raises(ValueError, match="cannot read .*training_state.pt.*damaged"):
+        run(_cfg(ckpt, out, resume=True, total_env_steps=128))
+
+
 def test_resume_without_checkpoint_and_missing_checkpoint_fail(tmp_path):
     with pytest.raises(FileNotFoundError, match="nothing to resume"):
         run(FinetuneConfig(task="toy_reach", output_dir=str(tmp_path / "o"), resume=True))

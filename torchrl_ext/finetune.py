@@ -33,6 +33,7 @@ import dataclasses
 import json
 import math
 import os
+import pickle
 import shutil
 import sys
 import time
@@ -269,7 +270,14 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     if cfg.resume:
         if not last.exists():
             raise FileNotFoundError(f"--resume=true but {last} does not exist; nothing to resume in {out_dir}")
-        state = torch.load(last / "training_state.pt", weights_only=False)
+        state_file = last / "training_state.pt"
+        try:
+            state = torch.load(state_file, weights_only=False)
+        except (RuntimeError, EOFError, OSError, pickle.UnpicklingError) as e:
+            raise ValueError(
+                f"cannot read {state_file} ({e}); the last checkpoint is damaged: point {last} at an "
+                "earlier checkpoints/<iteration> folder, or start a new run in another --output_dir"
+            ) from e
         checkpoint = str(last / "pretrained_model")
     else:
         if not cfg.checkpoint:
