@@ -16,12 +16,9 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-
-VENV_BIN = Path(sys.executable).parent
 
 
 @dataclass

@@ -76,6 +76,7 @@ def read_eval_info(eval_dir: Path) -> dict:
         "success_rate": overall.get("pc_success", float("nan")) / 100,
         "ci95": (lo, hi),
         "n_episodes": n,
+        "successes": k,
         "avg_sum_reward": overall.get("avg_sum_reward", float("nan")),
     }
 
@@ -197,7 +198,7 @@ def run_logged(cmd: list[str], log: str | os.PathLike, *, threads: int, echo: bo
 def lerobot_eval(ckpt: str | os.PathLike, *, suite: str, task: str, n_episodes: int, seed: int,
                  out: str | os.PathLike, log: str | os.PathLike, threads: int, echo: bool = False) -> dict:
     """Run ``lerobot-eval`` on a checkpoint (CPU, one env) and return :func:`read_eval_info` plus
-    ``seconds`` and ``successes``."""
+    ``seconds``."""
     seconds = run_logged([
         "lerobot-eval", f"--policy.path={ckpt}", f"--env.type={suite}", f"--env.task={task}",
         f"--eval.n_episodes={n_episodes}", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}",
@@ -205,5 +206,4 @@ def lerobot_eval(ckpt: str | os.PathLike, *, suite: str, task: str, n_episodes: 
     ], log, threads=threads, echo=echo)
     info = read_eval_info(Path(out))
     info["seconds"] = seconds
-    info["successes"] = round(info["success_rate"] * info["n_episodes"])
     return info

@@ -58,7 +58,6 @@ from pathlib import Path
 from lerobot_dmpo import reporting
 
 HERE = Path(__file__).resolve().parent
-VENV_BIN = Path(sys.executable).parent
 ENV_STATE_FLAG = "--lerobot-eval-with-env-state"  # internal: run lerobot-eval with the *_envstate env types
 DEFAULT_TASKS = ("PickCube-v1", "FetchPickAndPlace-v4")
 DIFFUSION_DOWN_DIMS = (64, 128, 256)
@@ -174,10 +173,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 # -- subprocesses --------------------------------------------------------------------------------
 
 
-def run_logged(cmd: list[str], log: Path, threads: int) -> float:
-    return reporting.run_logged(cmd, log, threads=threads, verbose=False)
-
-
 def say(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
@@ -191,9 +186,9 @@ def ensure_dataset(task: str, args) -> tuple[Path, dict]:
     sidecar = root / "meta" / "dmpo_record.json"
     if not root.exists():
         say(f"{task}: recording {args.episodes} expert episodes")
-        run_logged(["dmpo-record", "--task", task, "--root", str(root), "--n-episodes", str(args.episodes),
-                    "--seed", str(args.seed), "--only-success", "--no-progress"],
-                   args.out / "logs" / f"record_{task}.log", args.threads)
+        reporting.run_logged(["dmpo-record", "--task", task, "--root", str(root), "--n-episodes", str(args.episodes),
+                              "--seed", str(args.seed), "--only-success", "--no-progress"],
+                             args.out / "logs" / f"record_{task}.log", threads=args.threads, verbose=False)
     info = json.loads(sidecar.read_text())  # dmpo-record renames into place only once complete
     if info.get("n_episodes_attempted") != args.episodes or info.get("seed") != args.seed:
         raise SystemExit(f"{root} holds {info.get('n_episodes_attempted')} episodes recorded with seed "
@@ -248,7 +243,7 @@ def train(task: str, run: str, data_root: Path, args) -> dict:
            f"--dataset.repo_id=local/{data_root.name}", f"--dataset.root={data_root}", f"--output_dir={out_dir}",
            f"--steps={args.steps}", f"--batch_size={args.batch_size}", f"--save_freq={args.steps}",
            f"--log_freq={max(1, args.steps // 20)}", "--num_workers=0", "--wandb.enable=false", f"--seed={args.seed}"]
-    wall = run_logged(cmd, log, args.threads)
+    wall = reporting.run_logged(cmd, log, threads=args.threads, verbose=False)
     rows = parse_train_log(log.read_text(errors="replace"))
     result = {"task": task, "run": run, "checkpoint": str(ckpt), "train_wall_s": wall, "steps": args.steps,
               "batch_size": args.batch_size, "command": cmd, "log": str(log), "train_log": rows,
@@ -281,7 +276,8 @@ def evaluate(task: str, method: BenchMethod, ckpt: str, args) -> dict:
     cmd = [sys.executable, str(Path(__file__).resolve()), ENV_STATE_FLAG, *flags] if method.env_state \
         else ["lerobot-eval", *flags]
     say(f"{task}/{method.key}: lerobot-eval {args.eval_episodes} episodes")
-    wall = run_logged(cmd, args.out / "logs" / budget_tag(args) / f"eval_{task}_{method.key}.log", args.threads)
+    wall = reporting.run_logged(cmd, args.out / "logs" / budget_tag(args) / f"eval_{task}_{method.key}.log",
+                                threads=args.threads, verbose=False)
     meta = {"eval_wall_s": wall, "eval_command": cmd}
     meta_file.write_text(json.dumps(meta, indent=1))
     res = {**meta, **read_eval_info(out_dir)}
