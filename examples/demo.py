@@ -66,11 +66,15 @@ def run(cmd: list[str], log: Path, threads: int) -> str:
     return log.read_text(errors="replace")
 
 
-def lerobot_eval(ckpt: Path, args: Args, out: Path, log: Path) -> dict:
+def lerobot_eval(ckpt: Path, args: Args, out: Path, log: Path, data: Path) -> dict:
+    """``lerobot-eval`` on env seeds disjoint from the recording's (checked from both output files)."""
     from lerobot_dmpo import reporting
 
-    return reporting.lerobot_eval(ckpt, suite=_suite(args.task), task=args.task, n_episodes=args.eval_episodes,
-                                  seed=args.seed, out=out, log=log, threads=args.threads, echo=True)
+    info = reporting.lerobot_eval(ckpt, suite=_suite(args.task), task=args.task, n_episodes=args.eval_episodes,
+                                  seed=reporting.held_out_seed(args.seed), out=out, log=log, threads=args.threads,
+                                  echo=True)
+    info["seeds"] = reporting.check_held_out(data, out)
+    return info
 
 
 def measure_latency(ckpt: Path, threads: int, repeats: int = 50) -> dict[str, float]:
@@ -96,6 +100,15 @@ def measure_latency(ckpt: Path, threads: int, repeats: int = 50) -> dict[str, fl
                     times.append((time.perf_counter() - t0) * 1e3)
         result[f"{steps}-step"] = statistics.median(times)
     return result
+
+
+def _seed_lines(evals: dict[str, dict]) -> list[str]:
+    lines = []
+    for name, e in evals.items():
+        s = e["seeds"]
+        lines.append(f"- {name}: env seeds {s['eval_seeds'][0]}-{s['eval_seeds'][1]}, held out from the "
+                     f"demonstrations' seeds {s['recorded_seeds'][0]}-{s['recorded_seeds'][1]} (checked).")
+    return lines
 
 
 def write_report(out: Path, args: Args, train_rows: list[dict], evals: dict[str, dict], latency: dict,
@@ -127,6 +140,7 @@ def write_report(out: Path, args: Args, train_rows: list[dict], evals: dict[str,
         f"{args.episodes} recorded; expert success rate {record_info.get('expert_success_rate', float('nan')):.1%} "
         f"(per strategy: {record_info.get('expert_success_rate_per_strategy', {})}).", "",
         "## Success rates (lerobot-eval)", "",
+        *_seed_lines(evals), "",
         "| checkpoint | success | 95% CI | episodes | avg return |", "|---|---|---|---|---|",
     ]
     for name, e in evals.items():
@@ -179,7 +193,7 @@ def main() -> None:
         "lerobot-train", "--policy.type=dmpo", "--policy.device=cpu", "--policy.push_to_hub=false",
         f"--dataset.repo_id=local/{args.task}", f"--dataset.root={data}", f"--output_dir={bc_dir}",
         f"--steps={args.bc_steps}", f"--batch_size={args.batch_size}", f"--save_freq={args.bc_steps}",
-        "--log_freq=100", "--num_workers=0", "--wandb.enable=false", f"--seed={args.seed}",
+        "--log_freq=100", "--num_workers=0", "--trackio.enable=false", f"--seed={args.seed}",
     ], out / "logs" / "bc_train.log", threads)
     from lerobot_dmpo.reporting import parse_train_log
 
@@ -189,7 +203,7 @@ def main() -> None:
 
     evals = {}
     t0 = time.time()
-    evals["BC (one-step)"] = lerobot_eval(bc_ckpt, args, out / "eval_bc", out / "logs" / "eval_bc.log")
+    evals["BC (one-step)"] = lerobot_eval(bc_ckpt, args, out / "eval_bc", out / "logs" / "eval_bc.log", data)
     durations["eval BC"] = time.time() - t0
 
     if args.ppo_frames > 0:
@@ -202,7 +216,7 @@ def main() -> None:
         durations["PPO (dmpo-finetune)"] = time.time() - t0
         t0 = time.time()
         evals["BC + PPO"] = lerobot_eval(ppo_dir / "checkpoints" / "last" / "pretrained_model", args, out / "eval_ppo",
-                                         out / "logs" / "eval_ppo.log")
+                                         out / "logs" / "eval_ppo.log", data)
         durations["eval PPO"] = time.time() - t0
 
     latency = measure_latency(bc_ckpt, args.threads)

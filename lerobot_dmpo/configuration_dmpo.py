@@ -46,11 +46,12 @@ class DMPOConfig(PreTrainedConfig):
         state_embed_dim: output size of the state / environment-state encoder MLP.
         dropout: dropout inside the residual blocks.
         vit_patch_size / vit_width / vit_depth / vit_heads: the small ViT image encoder (a conv stem
-            makes ``vit_patch_size``-pixel patches; image height and width must be multiples of it).
+            makes ``vit_patch_size``-pixel patches; sides that are not multiples of it are padded).
         image_embed_dim: per-camera output size of the ViT.
         random_shift_pad: pixels of random-shift augmentation on images during training (0: off).
         time_sampler / logit_normal_mean / logit_normal_std: distribution of training times.
         flow_ratio: fraction of each batch trained with ``r = t`` (plain flow matching pairs).
+        one_step_fraction: fraction of each batch trained on the one-step query ``(t, r) = (1, 0)``.
         target_method: ``"jvp"`` (exact) or ``"finite_difference"`` MeanFlow target.
         fd_eps: step of the finite-difference target.
         adaptive_loss_p / adaptive_loss_c: adaptive loss weight ``1 / (err + c) ** p`` (p=0: MSE).
@@ -104,6 +105,7 @@ class DMPOConfig(PreTrainedConfig):
     logit_normal_mean: float = MeanFlowLossConfig.logit_normal_mean
     logit_normal_std: float = MeanFlowLossConfig.logit_normal_std
     flow_ratio: float = MeanFlowLossConfig.flow_ratio
+    one_step_fraction: float = MeanFlowLossConfig.one_step_fraction
     target_method: str = MeanFlowLossConfig.target_method
     fd_eps: float = MeanFlowLossConfig.fd_eps
     adaptive_loss_p: float = MeanFlowLossConfig.adaptive_p
@@ -180,6 +182,7 @@ class DMPOConfig(PreTrainedConfig):
             logit_normal_mean=self.logit_normal_mean,
             logit_normal_std=self.logit_normal_std,
             flow_ratio=1.0 if self.generator == "flow_matching" else self.flow_ratio,
+            one_step_fraction=0.0 if self.generator == "flow_matching" else self.one_step_fraction,
             target_method=self.target_method,
             fd_eps=self.fd_eps,
             adaptive_p=self.adaptive_loss_p,
@@ -213,11 +216,10 @@ class DMPOConfig(PreTrainedConfig):
             if len(ft.shape) != 3:
                 raise ValueError(f"image feature `{key}` must have shape (C, H, W), got {ft.shape}")
             _, h, w = ft.shape
-            if h % self.vit_patch_size or w % self.vit_patch_size:
+            if min(h, w) < self.vit_patch_size:
                 raise ValueError(
-                    f"image feature `{key}` has size {h}x{w}, which the ViT cannot cut into "
-                    f"`vit_patch_size`={self.vit_patch_size} patches; resize the images or set "
-                    "--policy.vit_patch_size to a divisor of both sides"
+                    f"image feature `{key}` has size {h}x{w}, smaller than one ViT patch "
+                    f"(`vit_patch_size`={self.vit_patch_size}); set --policy.vit_patch_size to at most {min(h, w)}"
                 )
 
     @property

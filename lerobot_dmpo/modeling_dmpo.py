@@ -4,8 +4,6 @@
 ``DMPOModel`` holds the networks and calls the maths in :mod:`lerobot_dmpo.generative`.
 """
 
-from __future__ import annotations
-
 import copy
 from collections import deque
 
@@ -68,9 +66,13 @@ class DMPOModel(nn.Module):
             config.horizon, self.action_dim, self.encoder.out_dim,
             config.exploration_sigma_min, config.exploration_sigma_max,
         )
-        self.loss_cfg = config.meanflow_loss_config()
         use_hidden = config.dispersive_variant != "none" and config.dispersive_layer != "obs_embedding"
         self.capture = FeatureCapture(select_blocks(self.velocity.blocks, config.dispersive_layer)) if use_hidden else None
+
+    @property
+    def loss_cfg(self):
+        """The MeanFlow objective of the current config (read at every loss call, never cached)."""
+        return self.config.meanflow_loss_config()
 
     def encode(self, obs: dict[str, Tensor]) -> Tensor:
         """Observation embedding ``(B, cond_dim)``."""
@@ -163,6 +165,10 @@ class DMPOPolicy(PreTrainedPolicy):
         self.config = config
         self.model = DMPOModel(config)
         self.ema_model = copy.deepcopy(self.model).requires_grad_(False) if config.use_ema else None
+        if self.ema_model is not None:
+            # One config for both copies: changing e.g. `policy.config.num_inference_steps` at run time
+            # changes how the policy acts (deepcopy would have given the EMA copy its own).
+            self.ema_model.config = config
         self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
         self._queues: dict[str, deque] = {}
         self.reset()

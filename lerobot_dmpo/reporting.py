@@ -14,6 +14,8 @@ import sys
 import time
 from pathlib import Path
 
+from .envs.tasks import HELD_OUT_SEED_OFFSET, held_out_seed  # noqa: F401  (re-exported)
+
 _TRAIN_LINE = re.compile(r"\bstep:(\d+[KMB]?)\s.*?\bloss:([0-9.eE+-]+)")
 _METRIC = re.compile(r"\b([a-z_]+):([0-9.eE+-]+)")
 
@@ -63,11 +65,36 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def check_held_out(dataset_root: str | os.PathLike, eval_dir: str | os.PathLike) -> dict[str, list[int]]:
+    """Raise if an episode ``lerobot-eval`` wrote to ``eval_dir`` used an env seed that ``dmpo-record``
+    recorded in ``dataset_root``; returns the ``[min, max]`` of both seed sets."""
+    sidecar = json.loads((Path(dataset_root) / "meta" / "dmpo_record.json").read_text())
+    recorded = {int(e["env_seed"]) for e in sidecar["episodes"]}
+    evaluated = read_eval_info(Path(eval_dir))["env_seeds"]
+    if not evaluated or any(s is None for s in evaluated):
+        raise ValueError(f"{eval_dir}/eval_info.json does not list a seed per episode; cannot check it is held out")
+    overlap = sorted(recorded & {int(s) for s in evaluated})
+    if overlap:
+        raise ValueError(f"evaluation in {eval_dir} used env seeds {overlap[:10]} that the demonstrations in "
+                         f"{dataset_root} were recorded with: the score would not be held out")
+    return {"recorded_seeds": [min(recorded), max(recorded)], "eval_seeds": [min(evaluated), max(evaluated)]}
+
+
+def eval_episodes(info: dict) -> list[dict]:
+    """The per-episode rows (``success``, ``sum_reward``, ``seed``, ...) of a ``lerobot-eval``
+    ``eval_info.json``: LeRobot 0.7 nests them per task (``per_task[i].metrics.per_episode``)."""
+    rows = list(info.get("per_episode") or [])
+    for task in info.get("per_task") or []:
+        rows.extend(task.get("metrics", {}).get("per_episode") or [])
+    return rows
+
+
 def read_eval_info(eval_dir: Path) -> dict:
-    """Success rate, return and episode count from a ``lerobot-eval`` output folder."""
+    """Success rate (with its 95% Wilson interval), return, episode count and the env seeds of a
+    ``lerobot-eval`` output folder."""
     info = json.loads((Path(eval_dir) / "eval_info.json").read_text())
     overall = info.get("overall", info.get("aggregated", {}))
-    per_ep = info.get("per_episode") or []
+    per_ep = eval_episodes(info)
     successes = [bool(e.get("success")) for e in per_ep if "success" in e]
     n = len(successes) or int(overall.get("n_episodes", 0))
     k = sum(successes) if successes else round(overall.get("pc_success", 0.0) / 100 * n)
@@ -78,6 +105,7 @@ def read_eval_info(eval_dir: Path) -> dict:
         "n_episodes": n,
         "successes": k,
         "avg_sum_reward": overall.get("avg_sum_reward", float("nan")),
+        "env_seeds": [e.get("seed") for e in per_ep],
     }
 
 

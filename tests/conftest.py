@@ -99,7 +99,7 @@ def lerobot_train(dataset_root: Path, output_dir: Path, *, steps: int, extra: li
         "lerobot-train", "--policy.type=dmpo", "--policy.device=cpu", "--policy.push_to_hub=false",
         "--dataset.repo_id=local/reach", f"--dataset.root={dataset_root}", f"--output_dir={output_dir}",
         f"--steps={steps}", "--batch_size=32", f"--save_freq={steps}", "--log_freq=20",
-        "--num_workers=0", "--wandb.enable=false", "--seed=0", "--policy.scheduler_warmup_steps=10", *extra,
+        "--num_workers=0", "--trackio.enable=false", "--seed=0", "--policy.scheduler_warmup_steps=10", *extra,
     ])
 
 

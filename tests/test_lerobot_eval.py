@@ -29,7 +29,7 @@ def _train(data_root: Path, out: Path, extra: tuple[str, ...] = ()) -> Path:
         "--policy.device=cpu", "--policy.push_to_hub=false",
         f"--dataset.repo_id=local/{data_root.name}", f"--dataset.root={data_root}", f"--output_dir={out}",
         "--steps=20", "--batch_size=16", "--save_freq=20", "--log_freq=10", "--env_eval_freq=0",
-        "--num_workers=0", "--wandb.enable=false", "--seed=0", *extra,
+        "--num_workers=0", "--trackio.enable=false", "--seed=0", *extra,
     ], timeout=600)
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     assert (ckpt / "model.safetensors").is_file() and (ckpt / "config.json").is_file()
@@ -192,16 +192,21 @@ def test_env_config_contract():
         "action": (4,), "observation.state": (42,), "observation.images.base_camera": (3, 48, 48),
     }
 
+    from lerobot.envs import make_env
+
     cfg = GymRoboticsEnvConfig(task="FetchPickAndPlace-v4", episode_length=7, render_mode=None)
-    vec = cfg.create_envs(n_envs=2)["gymnasium_robotics"][0]
+    vec = make_env(cfg, n_envs=2)["FetchPickAndPlace-v4"][0]  # LeRobot 0.7 builds it from sim_settings()
     try:
         assert list(vec.call("_max_episode_steps")) == [7, 7]
+        obs, _ = vec.reset(seed=[0, 1])
         assert vec.call("task_description")[0].startswith("Pick up the block")
-        obs, _ = vec.reset(seed=[0, 1], options={"lerobot_new_rollout": True})
-        assert obs["agent_pos"].shape == (2, 28)
+        assert obs["observation.state"].shape == (2, 28)
+        assert obs["observation.images.video"].shape == (2, 16, 16, 3)  # render_mode=None: placeholder frames
         for _ in range(7):
-            obs, _, terminated, truncated, info = vec.step(np.zeros((2, 4), np.float32))
-        assert truncated.all() and "final_info" in info and "is_success" in info["final_info"]
-        assert vec.envs[0].render().shape == (16, 16, 3)  # render_mode=None: placeholder frames
+            obs, reward, terminated, truncated, info = vec.step(np.zeros((2, 4), np.float32))
+        assert truncated.all() and info["is_success"].shape == (2,)
+        obs, reward, *_ = vec.step(np.zeros((2, 4), np.float32))  # finished envs stay finished
+        assert (reward == 0).all()
+        assert vec.render()[0].shape == (16, 16, 3)
     finally:
         vec.close()

@@ -196,3 +196,42 @@ def test_loss_has_aux_from_jvp_primal_with_gradients():
 def test_config_rejects_bad_values(kwargs, field):
     with pytest.raises(ValueError, match=field):
         MeanFlowLossConfig(**kwargs)
+
+
+def test_finite_difference_target_with_dropout_uses_one_mask():
+    """With dropout in training mode the three finite-difference calls share one mask, so the target
+    agrees with the exact JVP target computed under the same mask (same RNG state)."""
+    torch.manual_seed(0)
+    net = ResidualMLPVelocity(horizon=4, action_dim=3, cond_dim=5, hidden_dim=32, num_blocks=2, time_embed_dim=16,
+                              dropout=0.1).double().train()
+    for p in net.parameters():
+        p.data.normal_(0, 0.3)
+    a, e, cond, t, r = _batch(dtype=torch.float64)
+    z, v = interpolate(a, e, t), e - a
+
+    def u_fn(z_, t_, r_):
+        return net(z_, t_, r_, cond)
+
+    torch.manual_seed(5)
+    _, tgt_fd, _ = meanflow_target(u_fn, z, t, r, v, method="finite_difference", fd_eps=1e-5)
+    torch.manual_seed(5)
+    _, tgt_jvp, _ = meanflow_target(u_fn, z, t, r, v, method="jvp")
+    torch.testing.assert_close(tgt_fd, tgt_jvp, rtol=1e-5, atol=1e-6)
+    # the masks really differ between seeds (dropout is active), so the agreement is not trivial
+    torch.manual_seed(6)
+    _, tgt_other, _ = meanflow_target(u_fn, z, t, r, v, method="jvp")
+    assert (tgt_other - tgt_jvp).abs().max() > 1e-2
+
+
+def test_one_step_fraction_trains_the_one_jump_query():
+    cfg = MeanFlowLossConfig(flow_ratio=0.5, one_step_fraction=0.25)
+    t, r = sample_times(20000, cfg, generator=torch.Generator().manual_seed(0))
+    one = (t == 1) & (r == 0)
+    assert abs(one.float().mean().item() - 0.25) < 0.02
+    assert abs((t == r).float().mean().item() - 0.5) < 0.02
+    assert not ((t == r) & one).any()
+    # without it the one-jump interval is essentially never drawn (the reason the field exists)
+    t0, r0 = sample_times(20000, MeanFlowLossConfig(), generator=torch.Generator().manual_seed(0))
+    assert ((t0 - r0) > 0.9).float().mean().item() < 2e-3
+    with pytest.raises(ValueError, match="one_step_fraction"):
+        MeanFlowLossConfig(flow_ratio=0.8, one_step_fraction=0.3)

@@ -50,8 +50,8 @@ def test_no_usable_input_is_named():
         DMPOPolicy(cfg)
 
 
-def test_image_size_the_vit_cannot_patch():
-    cfg = _cfg({**STATE, "observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 30, 32))})
+def test_image_smaller_than_a_vit_patch_is_named():
+    cfg = _cfg({**STATE, "observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 6, 32))})
     with pytest.raises(ValueError, match="vit_patch_size"):
         DMPOPolicy(cfg)
 

@@ -87,6 +87,32 @@ def test_checkpoint_round_trips_through_lerobot_loader(trained):
     assert action.shape == (1, 2) and torch.isfinite(action).all()
 
 
+def test_metrics_log_both_scores_and_the_sampled_one_is_what_the_checkpoint_does(trained):
+    """Every evaluation logs the deterministic (e = 0) score and the score of the policy as lerobot-eval
+    runs it (e ~ N(0, I), no exploration noise); the latter's action is the saved checkpoint's own."""
+    from tensordict import TensorDict
+
+    from torchrl_ext.actors import DMPOActor
+
+    _, out, summary = trained
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in rows if "eval_success" in r]
+    assert len(evals) == 2  # eval_every=0: before and after
+    for r in evals + [summary["initial_eval"], summary["final_eval"]]:
+        for prefix in ("eval", "eval_sampled"):
+            assert 0.0 <= r[f"{prefix}_success"] <= 1.0 and r[f"{prefix}_decisions"] >= 1
+            assert isinstance(r[f"{prefix}_return"], float)
+    path = summary["checkpoint"]
+    actor = DMPOActor.from_pretrained(path)
+    policy = DMPOPolicy.from_pretrained(path).eval()
+    obs = torch.rand(5, 4) * 2 - 1  # normalised observations
+    td = TensorDict({"observation.state": obs}, batch_size=[5])
+    actor.sampled_noise_action(td, generator=torch.Generator().manual_seed(3))
+    e = torch.randn(5, 4, 2, generator=torch.Generator().manual_seed(3))
+    chunk = policy.predict_action_chunk({"observation.state": obs}, noise=e)
+    torch.testing.assert_close(td["action"], chunk[:, :2], rtol=0, atol=1e-6)
+
+
 def test_resume_continues_from_last_checkpoint(tmp_path):
     ckpt = _save_tiny_checkpoint(tmp_path / "bc" / "pretrained_model")
     out = tmp_path / "out"
@@ -157,7 +183,7 @@ def test_cli_pipeline_lerobot_train_finetune_eval(tmp_path):
         "--policy.state_embed_dim=32", "--policy.time_embed_dim=16", "--policy.scheduler_warmup_steps=5",
         "--policy.device=cpu", "--policy.push_to_hub=false", "--dataset.repo_id=local/reach",
         f"--dataset.root={tmp_path / 'reach'}", f"--output_dir={tmp_path / 'bc'}", "--steps=20", "--batch_size=16",
-        "--save_freq=20", "--env_eval_freq=0", "--num_workers=0", "--wandb.enable=false", "--seed=0",
+        "--save_freq=20", "--env_eval_freq=0", "--num_workers=0", "--trackio.enable=false", "--seed=0",
     ], timeout=600)
     bc = tmp_path / "bc" / "checkpoints" / "last" / "pretrained_model"
     run_cli([

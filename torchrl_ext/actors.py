@@ -66,6 +66,7 @@ __all__ = [
     "DMPOActor",
     "DMPOValueNetwork",
     "MeanFlowChainDistribution",
+    "SampledNoisePolicy",
     "load_dmpo_checkpoint",
     "make_dmpo_critic",
 ]
@@ -392,6 +393,18 @@ class DMPOActor(TensorDictModuleBase):
             return final
         return MeanFlowChainDistribution(final, self._unflatten(prefix_lp, batch), self._unflatten(prefix_ent, batch))
 
+    @torch.no_grad()
+    def sampled_noise_action(self, tensordict: TensorDictBase, generator: torch.Generator | None = None
+                             ) -> TensorDictBase:
+        """Write ``action`` as ``lerobot-eval`` acts with the saved checkpoint: ``e ~ N(0, I)`` (from
+        ``generator``), the ``num_steps`` sampler, the clamp, no exploration noise; the executed rows."""
+        obs, batch = self._observations(tensordict)
+        cond = self.model.encode(obs)
+        e = torch.randn((cond.shape[0], *self._chunk_shape()), generator=generator, dtype=cond.dtype).to(cond.device)
+        chunk = self.model.sample(cond, e, self.num_steps)
+        tensordict.set(self.action_key, self._unflatten(chunk[:, self.window], batch))
+        return tensordict
+
     def deterministic_chunk(self, tensordict: TensorDictBase, model: nn.Module | None = None,
                             clamp: bool = False) -> tuple[Tensor, Tensor]:
         """Noise-free chunk ``a(obs, e=0)`` ``(N, horizon, A)`` with gradients, and the embedding.
@@ -456,6 +469,21 @@ class DMPOActor(TensorDictModuleBase):
 
 
 # ----------------------------------------------------------------------------- critic
+class SampledNoisePolicy(TensorDictModuleBase):
+    """The actor's policy as ``lerobot-eval`` runs the saved checkpoint (``e ~ N(0, I)`` from ``generator``,
+    no exploration noise), as a TensorDict module for ``env.rollout``; see
+    :meth:`DMPOActor.sampled_noise_action`."""
+
+    def __init__(self, actor: DMPOActor, generator: torch.Generator | None = None):
+        super().__init__()
+        self.__dict__["_actor"] = actor  # not a submodule: this wrapper owns no parameters
+        self.generator = generator
+        self.in_keys, self.out_keys = list(actor.in_keys), [actor.action_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.__dict__["_actor"].sampled_noise_action(tensordict, generator=self.generator)
+
+
 class DMPOValueNetwork(nn.Module):
     """State-value network ``V(obs)`` on the same (normalised) observation keys as the actor.
 

@@ -151,22 +151,35 @@ def _save_checkpoint(out_dir: Path, iteration: int, actor, training_state: dict[
 # ----------------------------------------------------------------------------- evaluation
 @torch.no_grad()
 def evaluate(actor, env, num_episodes: int, seed: int) -> dict[str, float]:
-    """Deterministic (e = 0, no exploration noise) episodes on an unbatched env: success rate and return."""
+    """Evaluate the actor on an unbatched env, episode ``i`` on env seed ``seed + i``, two ways:
+
+    * ``eval_success`` / ``eval_return``: deterministic, ``e = 0`` and no exploration noise;
+    * ``eval_sampled_success`` / ``eval_sampled_return``: as ``lerobot-eval`` runs the saved
+      checkpoint, ``e ~ N(0, I)`` (seeded per episode, from its own generator so the training RNG
+      stream does not depend on how often one evaluates) and no exploration noise.
+    """
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    successes, returns, lengths = [], [], []
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
+    from .actors import SampledNoisePolicy
+
+    out: dict[str, float] = {}
+    for prefix, sampled in (("eval", False), ("eval_sampled", True)):
+        successes, returns, lengths = [], [], []
         for i in range(num_episodes):
             env.set_seed(seed + i)
-            ro = env.rollout(100_000, actor, break_when_any_done=True)
+            if sampled:
+                policy = SampledNoisePolicy(actor, torch.Generator().manual_seed(seed + i))
+                ro = env.rollout(100_000, policy, break_when_any_done=True)
+            else:
+                with set_exploration_type(ExplorationType.DETERMINISTIC):
+                    ro = env.rollout(100_000, actor, break_when_any_done=True)
             successes.append(bool(ro["next", "is_success"].any()))
             returns.append(float(ro["next", "reward"].sum()))
             lengths.append(int(ro.shape[-1]))
-    return {
-        "eval_success": sum(successes) / len(successes),
-        "eval_return": sum(returns) / len(returns),
-        "eval_decisions": sum(lengths) / len(lengths),
-    }
+        out[f"{prefix}_success"] = sum(successes) / len(successes)
+        out[f"{prefix}_return"] = sum(returns) / len(returns)
+        out[f"{prefix}_decisions"] = sum(lengths) / len(lengths)
+    return out
 
 
 def _episode_stats(data) -> dict[str, float]:
@@ -194,14 +207,18 @@ def plot_curve(metrics_file: Path, out_png: Path) -> None:
         return
     x = sorted(by_step)
     fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
-    ax[0].plot(x, [100 * by_step[k]["eval_success"] for k in x], marker="o")
+    for prefix, label in (("eval_sampled", "e ~ N(0, I), as lerobot-eval"), ("eval", "deterministic, e = 0")):
+        if f"{prefix}_success" not in by_step[x[0]]:
+            continue
+        ax[0].plot(x, [100 * by_step[k][f"{prefix}_success"] for k in x], marker="o", label=label)
+        ax[1].plot(x, [by_step[k][f"{prefix}_return"] for k in x], marker="o", label=label)
     ax[0].set(xlabel="env steps", ylabel="eval success (%)", ylim=(-2, 102))
-    ax[1].plot(x, [by_step[k]["eval_return"] for k in x], marker="o")
     ax[1].set(xlabel="env steps", ylabel="eval return")
     for a in ax:
         a.grid(alpha=0.3)
+        a.legend(fontsize=8)
         a.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v / 1000:g}k" if v else "0"))
-    fig.suptitle("dmpo-finetune: deterministic evaluation (e = 0, no exploration noise)", fontsize=10)
+    fig.suptitle("dmpo-finetune: held-out evaluation without exploration noise", fontsize=10)
     fig.tight_layout()
     fig.savefig(out_png, dpi=120)
     plt.close(fig)
@@ -262,6 +279,8 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     from torchrl.data import LazyTensorStorage, ReplayBuffer
     from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
     from tqdm.auto import tqdm
+
+    from lerobot_dmpo.envs.tasks import held_out_seed
 
     torch.set_num_threads(cfg.torch_threads)
     out_dir = Path(cfg.output_dir)
@@ -327,7 +346,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
             "torch_rng": torch.get_rng_state(), "config": dataclasses.asdict(cfg),
         }
 
-    eval_seed = cfg.seed + 1_000_000
+    eval_seed = held_out_seed(cfg.seed)  # disjoint from the demonstrations' and the training envs' seeds
     if state is None:
         ev = evaluate(actor, eval_env, cfg.eval_episodes, eval_seed)
         history["initial_eval"] = ev
@@ -403,6 +422,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
                 log(row)
                 bar.update(steps)
                 bar.set_postfix({k: f"{row[k]:.3g}" for k in ("train_return", "train_success", "eval_success",
+                                                            "eval_sampled_success",
                                                             "approx_kl", "clip_fraction", "explained_variance",
                                                             "loss_critic", "fps") if k in row})
                 if cfg.save_every and iteration % cfg.save_every == 0:

@@ -350,7 +350,7 @@ def main(argv: list[str] | None = None) -> dict:
         f"--dataset.repo_id=local/{data.name}", f"--dataset.root={data}", f"--output_dir={bc_dir}",
         f"--steps={args.bc_steps}", f"--batch_size={args.bc_batch_size}", f"--save_freq={args.bc_steps}",
         f"--log_freq={max(1, args.bc_steps // 10)}", "--num_workers=0", "--env_eval_freq=0",
-        "--wandb.enable=false", f"--seed={args.seed}",
+        "--trackio.enable=false", f"--seed={args.seed}",
     ], out / "logs" / "bc_train.log", threads=args.threads)
     bc_ckpt = bc_dir / "checkpoints" / "last" / "pretrained_model"
 

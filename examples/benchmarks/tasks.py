@@ -242,7 +242,7 @@ def train(task: str, run: str, data_root: Path, args) -> dict:
     cmd = ["lerobot-train", *train_flags(run), "--policy.device=cpu", "--policy.push_to_hub=false",
            f"--dataset.repo_id=local/{data_root.name}", f"--dataset.root={data_root}", f"--output_dir={out_dir}",
            f"--steps={args.steps}", f"--batch_size={args.batch_size}", f"--save_freq={args.steps}",
-           f"--log_freq={max(1, args.steps // 20)}", "--num_workers=0", "--wandb.enable=false", f"--seed={args.seed}"]
+           f"--log_freq={max(1, args.steps // 20)}", "--num_workers=0", "--trackio.enable=false", f"--seed={args.seed}"]
     wall = reporting.run_logged(cmd, log, threads=args.threads, verbose=False)
     rows = parse_train_log(log.read_text(errors="replace"))
     result = {"task": task, "run": run, "checkpoint": str(ckpt), "train_wall_s": wall, "steps": args.steps,

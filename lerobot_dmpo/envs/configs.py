@@ -25,19 +25,18 @@ from __future__ import annotations
 import logging
 import sys
 from dataclasses import dataclass, field
-from functools import partial
 from typing import Any, ClassVar
 
-import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature, PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
-from lerobot.envs.utils import FreezeAfterEpisodeEnd, env_to_policy_features
+from lerobot.envs.utils import env_to_policy_features
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-from .tasks import OBS_TYPES, TASKS, TaskSpec, get_task, list_tasks
+from .tasks import OBS_TYPES, TASKS, TaskSpec, get_task, gym_id, list_tasks, register_gym_ids
 
 logger = logging.getLogger(__name__)
+register_gym_ids()
 
 
 class FeatureMismatchError(ValueError):
@@ -57,9 +56,11 @@ class TaskEnvConfig(EnvConfig):
             ``observation.images.<camera>`` for every camera of the task).
         image_size: side of the square camera images (``pixels_agent_pos``); must match the data the
             policy was trained on.
-        render_mode: ``"rgb_array"`` lets ``lerobot-eval`` save videos (``null`` turns rendering off,
-            then ``render()`` returns small black frames so ``lerobot-eval``'s video writer still works).
-        render_size: side of the rendered video frames.
+        render_mode: ``"rgb_array"`` lets ``lerobot-eval`` save videos (``null`` turns rendering off; the
+            videos are then small black frames, LeRobot 0.7 always writes them).
+        render_size: side of the rendered video frames (state observations).
+        video_episodes: episodes per sub-env whose video frames are rendered (state observations;
+            ``lerobot-eval`` writes videos of its first 10 episodes, later ones get black frames for free).
     """
 
     suite: ClassVar[str] = ""
@@ -71,6 +72,7 @@ class TaskEnvConfig(EnvConfig):
     image_size: int = 64
     render_mode: str | None = "rgb_array"
     render_size: int = 256
+    video_episodes: int = 10
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -129,37 +131,26 @@ class TaskEnvConfig(EnvConfig):
             "render_mode": self.render_mode,
             "max_episode_steps": self.episode_length,
             "render_size": self.render_size,
+            "video_episodes": self.video_episodes,
         }
 
     # ------------------------------------------------------------------ envs
-    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        """``{suite: {0: VectorEnv}}`` of ``n_envs`` task envs (autoreset mode ``SAME_STEP``)."""
+    def sim_settings(self) -> dict[str, Any]:
+        """LeRobot 0.7's description of the simulator: its ``gym`` integration builds every sub-env with
+        ``gym.make("lerobot_dmpo/<task>", **gym_kwargs)`` (registered when :mod:`lerobot_dmpo` is imported,
+        also inside LeRobot's env worker processes) and runs them in a ``LocalVectorEnv`` (no autoreset: a
+        finished sub-env stays finished until the next reset)."""
         self._check_owning_policy()
-        if n_envs < 1:
-            raise ValueError(f"n_envs must be >= 1, got {n_envs}")
-        fns = [partial(_build_env, self.task, self.gym_kwargs) for _ in range(n_envs)]
-        if use_async_envs and n_envs > 1:
-            vec = gym.vector.AsyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
-                                            context="forkserver")
-        else:
-            vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-        try:
-            self._check_spaces(vec)
-        except Exception:
-            vec.close()
-            raise
-        return {self.type: {0: vec}}
-
-    def _check_spaces(self, vec: gym.vector.VectorEnv) -> None:
-        """The built env must give exactly the declared features (guards TaskSpec / env drift)."""
-        space = vec.single_observation_space
-        got = {"agent_pos": tuple(space["agent_pos"].shape), ACTION: tuple(vec.single_action_space.shape)}
-        if "pixels" in space.spaces:
-            got.update({f"pixels/{c}": tuple(s.shape) for c, s in space["pixels"].spaces.items()})
-        declared = {k: tuple(ft.shape) for k, ft in self.features.items()}
-        if got != declared:
-            raise RuntimeError(f"{self.type}:{self.task} env spaces {got} differ from its declared features "
-                               f"{declared} (TaskSpec out of date?)")
+        return {
+            "type": "gym",
+            "task": self.task,
+            "fps": self.fps,
+            "control_mode": "delta",
+            "semantics": f"{self.type}-delta-v1",
+            # `instruction` is set as the built env's `task_description` (gymnasium wrappers do not forward it)
+            "kwargs": {"gym_id": gym_id(self.task), "gym_kwargs": self.gym_kwargs,
+                       "disable_env_checker": self.disable_env_checker, "instruction": self.spec.description},
+        }
 
     def get_env_processors(self):
         """Identity pipelines (the envs already speak LeRobot's conventions), after the feature check."""
@@ -249,25 +240,6 @@ def _fitting_tasks(policy_cfg: PreTrainedConfig) -> str:
         return ""
     return " (tasks whose state/action sizes fit: " + "; ".join(
         f"--env.type={s.suite} --env.task={s.name}" for s in fits) + ")"
-
-
-def _build_env(task: str, kwargs: dict[str, Any]) -> gym.Env:
-    """Module-level (picklable) factory of one sub-env, for Sync and Async vector envs."""
-    # FreezeAfterEpisodeEnd: a finished sub-env replays its terminal step instead of simulating
-    # (and auto-resetting) while the other sub-envs of the batch finish their episodes.
-    env: gym.Env = FreezeAfterEpisodeEnd(get_task(task).make_env(**kwargs))
-    if kwargs.get("render_mode") is None:
-        env = _BlackRender(env)
-    return env
-
-
-class _BlackRender(gym.Wrapper):
-    """``render()`` -> a tiny black frame, for ``render_mode=None`` (lerobot-eval always renders)."""
-
-    def render(self):
-        import numpy as np  # noqa: PLC0415
-
-        return np.zeros((16, 16, 3), dtype=np.uint8)
 
 
 def _find_owning_pipeline(env_cfg: EnvConfig, max_depth: int = 16) -> tuple[PreTrainedConfig | None, dict | None]:

@@ -26,6 +26,16 @@ import numpy as np
 
 OBS_TYPES = ("state", "pixels_agent_pos")
 
+# Held-out evaluation: ``dmpo-record --seed S`` uses env seeds ``S + i`` (i < number of episodes), PPO
+# trains on ``S + iteration + j``; every evaluation (the demo, the benchmarks, ``dmpo-finetune``'s own)
+# starts at ``S + HELD_OUT_SEED_OFFSET``, so no evaluated initial state was demonstrated or trained on.
+HELD_OUT_SEED_OFFSET = 1_000_000
+
+
+def held_out_seed(seed: int) -> int:
+    """First env seed of an evaluation disjoint from a recording (and PPO run) made with ``seed``."""
+    return seed + HELD_OUT_SEED_OFFSET
+
 
 class ScriptedExpert(abc.ABC):
     """A hand-written controller with several distinct strategies (no learned weights).
@@ -113,3 +123,75 @@ def list_tasks(suite: str | None = None) -> list[str]:
 def _load_suites() -> None:
     # Importing the suite modules registers their tasks (they import simulators lazily).
     from . import gym_robotics, maniskill  # noqa: F401
+
+
+# ----------------------------------------------------------------------------- gymnasium ids
+GYM_NAMESPACE = "lerobot_dmpo"
+VIDEO_KEY = "video"
+
+
+def gym_id(task: str) -> str:
+    """Gymnasium id of a task as LeRobot's ``gym`` integration builds it: ``lerobot_dmpo/<task>``.
+
+    The namespace is this package's import name: LeRobot imports it to register the ids when a worker
+    process does not know them yet."""
+    return f"{GYM_NAMESPACE}/{task}"
+
+
+def make_lerobot_env(
+    task: str,
+    obs_type: str = "state",
+    image_size: int = 64,
+    render_mode: str | None = None,
+    max_episode_steps: int | None = None,
+    render_size: int = 256,
+    video_episodes: int = 10,
+) -> gym.Env:
+    """A task env for ``lerobot-eval`` (the entry point of every ``lerobot_dmpo/<task>`` gymnasium id).
+
+    LeRobot 0.7 takes video frames from the observation (the first RGB image) instead of calling
+    ``render()``. State-only envs therefore also return ``pixels["video"]``: the ``render_size`` frame of
+    ``render()`` during the first ``video_episodes`` episodes of each sub-env (lerobot-eval writes videos of
+    its first 10 episodes) and a black frame of the same size afterwards, so later episodes cost no
+    rendering. With ``render_mode=None`` the frame is a 16x16 black placeholder. Image observations
+    (``pixels_agent_pos``) are used as the video as they are.
+    """
+    spec = get_task(task)
+    env = spec.make_env(obs_type=obs_type, image_size=image_size, render_mode=render_mode,
+                        max_episode_steps=max_episode_steps, render_size=render_size)
+    if obs_type == "state":
+        env = VideoFrameObservation(env, render_size if render_mode else 16, video_episodes if render_mode else 0)
+    return env
+
+
+class VideoFrameObservation(gym.ObservationWrapper):
+    """Adds ``pixels = {"video": uint8 (size, size, 3)}`` to a state observation (see :func:`make_lerobot_env`)."""
+
+    def __init__(self, env: gym.Env, size: int, rendered_episodes: int):
+        super().__init__(env)
+        self.size, self.rendered_episodes, self.episodes = int(size), int(rendered_episodes), 0
+        frame = gym.spaces.Box(0, 255, (self.size, self.size, 3), dtype=np.uint8)
+        self.observation_space = gym.spaces.Dict(
+            {**env.observation_space.spaces, "pixels": gym.spaces.Dict({VIDEO_KEY: frame})}
+        )
+
+    def reset(self, **kwargs):
+        self.episodes += 1
+        return super().reset(**kwargs)
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        if self.episodes <= self.rendered_episodes:
+            frame = np.asarray(self.env.render(), dtype=np.uint8)
+            if frame.shape != (self.size, self.size, 3):
+                raise RuntimeError(f"render() gave a frame of shape {frame.shape}, expected {(self.size, self.size, 3)}")
+        else:
+            frame = np.zeros((self.size, self.size, 3), dtype=np.uint8)
+        return {**observation, "pixels": {VIDEO_KEY: frame}}
+
+
+def register_gym_ids() -> None:
+    """Register ``lerobot_dmpo/<task>`` for every task (idempotent)."""
+    for name in list_tasks():
+        if gym_id(name) not in gym.registry:
+            gym.register(gym_id(name), entry_point=make_lerobot_env, kwargs={"task": name},
+                         disable_env_checker=True)

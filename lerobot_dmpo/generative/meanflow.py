@@ -26,7 +26,7 @@ from torch import Tensor
 
 VelocityFn = Callable[[Tensor, Tensor, Tensor], Tensor]
 
-TIME_SAMPLERS = ("logit_normal", "uniform")
+TIME_SAMPLERS = ("logit_normal", "uniform", "uniform_interval")
 TARGET_METHODS = ("jvp", "finite_difference")
 
 
@@ -35,10 +35,16 @@ class MeanFlowLossConfig:
     """Hyper-parameters of the MeanFlow training objective.
 
     Args:
-        time_sampler: distribution of the two raw times, one of ``TIME_SAMPLERS``.
+        time_sampler: distribution of ``(t, r)``, one of ``TIME_SAMPLERS``: ``logit_normal`` and
+            ``uniform`` sort two draws (``t = max``, ``r = min``); ``uniform_interval`` draws the
+            interval length ``h = t - r ~ U(0, 1)`` and then ``t ~ U(h, 1)``.
         logit_normal_mean / logit_normal_std: parameters of ``sigmoid(N(mean, std))``.
         flow_ratio: fraction of the batch with ``r = t`` (plain flow-matching pairs). Policy
             papers use 0.5, the image MeanFlow paper 0.25.
+        one_step_fraction: fraction of the batch trained on the one-step query itself,
+            ``(t, r) = (1, 0)`` (``z = e``). Two logit-normal draws almost never give ``t - r`` near 1
+            (``P(t - r > 0.9) < 1e-3`` with mean -0.4, std 1), so without it the one jump the policy
+            makes at inference is an extrapolation of what was trained.
         target_method: ``"jvp"`` (exact, one forward-mode pass) or ``"finite_difference"``
             (central difference along ``(v, 1, 0)``; for backends without forward-mode AD).
         fd_eps: step of the central difference, in units of ``t``.
@@ -49,6 +55,7 @@ class MeanFlowLossConfig:
     logit_normal_mean: float = -0.4
     logit_normal_std: float = 1.0
     flow_ratio: float = 0.5
+    one_step_fraction: float = 0.0
     target_method: str = "jvp"
     fd_eps: float = 1e-3
     adaptive_p: float = 0.5
@@ -63,6 +70,11 @@ class MeanFlowLossConfig:
             )
         if not 0.0 <= self.flow_ratio <= 1.0:
             raise ValueError(f"flow_ratio must be in [0, 1], got {self.flow_ratio}")
+        if not 0.0 <= self.one_step_fraction <= 1.0 - self.flow_ratio:
+            raise ValueError(
+                f"one_step_fraction must be in [0, 1 - flow_ratio] = [0, {1.0 - self.flow_ratio}], "
+                f"got {self.one_step_fraction}"
+            )
         if self.logit_normal_std <= 0:
             raise ValueError(f"logit_normal_std must be > 0, got {self.logit_normal_std}")
         if self.fd_eps <= 0:
@@ -88,8 +100,8 @@ def sample_times(
 ) -> tuple[Tensor, Tensor]:
     """Draw ``(t, r)`` with ``0 <= r <= t <= 1``, each ``(B,)``.
 
-    Two independent times are drawn, sorted (``t = max``, ``r = min``), and a ``flow_ratio``
-    fraction of the batch gets ``r = t``.
+    Two independent times are drawn, sorted (``t = max``, ``r = min``); a ``flow_ratio`` fraction
+    of the batch gets ``r = t`` and a disjoint ``one_step_fraction`` gets ``(t, r) = (1, 0)``.
     """
     shape = (batch_size, 2)
     if cfg.time_sampler == "logit_normal":
@@ -97,10 +109,19 @@ def sample_times(
         times = torch.sigmoid(raw * cfg.logit_normal_std + cfg.logit_normal_mean)
     else:
         times = torch.rand(shape, device=device, dtype=dtype, generator=generator)
-    t = times.max(dim=1).values
-    r = times.min(dim=1).values
-    flow_mask = torch.rand(batch_size, device=device, dtype=dtype, generator=generator) < cfg.flow_ratio
-    r = torch.where(flow_mask, t, r)
+    if cfg.time_sampler == "uniform_interval":
+        # interval length h ~ U(0, 1), then its end t ~ U(h, 1): every h as likely, up to the one jump h = 1
+        h, frac = times.unbind(dim=1)
+        t = h + (1.0 - h) * frac
+        r = t - h
+    else:
+        t = times.max(dim=1).values
+        r = times.min(dim=1).values
+    u = torch.rand(batch_size, device=device, dtype=dtype, generator=generator)
+    r = torch.where(u < cfg.flow_ratio, t, r)
+    one_step = (u >= cfg.flow_ratio) & (u < cfg.flow_ratio + cfg.one_step_fraction)
+    t = torch.where(one_step, torch.ones_like(t), t)
+    r = torch.where(one_step, torch.zeros_like(r), r)
     return t, r
 
 
@@ -141,12 +162,18 @@ def meanflow_target(
         else:
             (u, dudt), aux = torch.func.jvp(u_fn, (z, t, r), tangents), None
     elif method == "finite_difference":
+        # The three calls must see one network: a random layer in training mode (dropout) would draw a
+        # new mask per call and the difference quotient would be mask noise / (2 eps). Each call starts
+        # from the same RNG state, so every random draw (each dropout mask) is repeated exactly.
+        rng = _rng_state(z.device)
         out = u_fn(z, t, r)
         u, aux = out if has_aux else (out, None)
         with torch.no_grad():
             eps_t = torch.full_like(t, fd_eps)
             eps_z = _bcast(eps_t, z)
+            _set_rng_state(z.device, rng)
             u_plus = u_fn(z + eps_z * v, t + eps_t, r)
+            _set_rng_state(z.device, rng)
             u_minus = u_fn(z - eps_z * v, t - eps_t, r)
             if has_aux:
                 u_plus, u_minus = u_plus[0], u_minus[0]
@@ -155,6 +182,20 @@ def meanflow_target(
         raise ValueError(f"target method {method!r} is unknown; choose one of {TARGET_METHODS}")
     u_tgt = (v - _bcast(t - r, z) * dudt).detach()
     return u, u_tgt, aux
+
+
+def _rng_state(device: torch.device) -> Tensor:
+    """The state of the generator random layers on ``device`` draw from (the default one)."""
+    if device.type == "cuda":
+        return torch.cuda.get_rng_state(device)
+    return torch.get_rng_state()
+
+
+def _set_rng_state(device: torch.device, state: Tensor) -> None:
+    if device.type == "cuda":
+        torch.cuda.set_rng_state(state, device)
+    else:
+        torch.set_rng_state(state)
 
 
 def adaptive_weighted_loss(pred: Tensor, target: Tensor, p: float = 0.5, c: float = 1e-3) -> Tensor:

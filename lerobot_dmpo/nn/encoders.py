@@ -41,9 +41,12 @@ def random_shift(images: Tensor, pad: int, generator: torch.Generator | None = N
 class SmallViT(nn.Module):
     """A compact ViT for low-resolution robot cameras.
 
-    A two-layer conv stem turns ``(N, 3, H, W)`` into ``(H/p) * (W/p)`` patch tokens of width
+    A two-layer conv stem turns ``(N, 3, H, W)`` into ``ceil(H/p) * ceil(W/p)`` patch tokens of width
     ``width`` (``p = patch_size``), learned position embeddings are added, ``depth`` pre-norm
     transformer layers mix them, and the tokens are mean-pooled and projected to ``out_dim``.
+    A side that is not a multiple of ``p`` is replicate-padded on the bottom / right to the next
+    multiple (84 -> 88 with ``p = 8``: an 11 x 11 grid), so every common camera size works as it is
+    (84 x 84 Robomimic / LeRobot fixtures, 96 x 96 PushT, 64 x 64) and no pixel is cropped away.
     """
 
     def __init__(
@@ -57,9 +60,10 @@ class SmallViT(nn.Module):
     ):
         super().__init__()
         c, h, w = image_shape
-        if h % patch_size or w % patch_size:
-            raise ValueError(f"image size {h}x{w} is not a multiple of patch_size={patch_size}")
-        self.num_patches = (h // patch_size) * (w // patch_size)
+        if h < patch_size or w < patch_size:
+            raise ValueError(f"image size {h}x{w} is smaller than one patch (patch_size={patch_size})")
+        self.pad_h, self.pad_w = -h % patch_size, -w % patch_size
+        self.num_patches = ((h + self.pad_h) // patch_size) * ((w + self.pad_w) // patch_size)
         self.stem = nn.Sequential(
             nn.Conv2d(c, width // 2, kernel_size=3, stride=1, padding=1),
             nn.GELU(),
@@ -75,6 +79,8 @@ class SmallViT(nn.Module):
         self.proj = nn.Linear(width, out_dim)
 
     def forward(self, images: Tensor) -> Tensor:
+        if self.pad_h or self.pad_w:
+            images = F.pad(images, (0, self.pad_w, 0, self.pad_h), mode="replicate")
         tokens = self.stem(images).flatten(2).transpose(1, 2)  # (N, num_patches, width)
         tokens = self.transformer(tokens + self.pos_embed)
         return self.proj(self.norm(tokens).mean(dim=1))  # (N, out_dim)

@@ -1,0 +1,162 @@
+"""BC study on a real task: one step vs four steps of the same checkpoint, per training variant.
+
+For every variant (a set of ``--policy.*`` overrides of the ``dmpo`` defaults): ``lerobot-train`` on
+the same recorded demonstrations and budget, then ``lerobot-eval`` of the *same* checkpoint with
+``--policy.num_inference_steps=1`` and ``=4`` on held-out env seeds (``seed + 1,000,000 + i``; the
+demonstrations use ``seed + i``, checked from both output files). Writes ``results.json``,
+``results.md`` and ``one_vs_four_<task>.png`` under ``--out`` and prints the table.
+
+    .venv/bin/python examples/benchmarks/bc_study.py --task PickCube-v1 --variants default,uniform
+    .venv/bin/python examples/benchmarks/bc_study.py --list
+
+Two trainings run at a time (``--parallel``), one torch thread each. Finished trainings and
+evaluations in ``--out`` are reused, so an interrupted study resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from lerobot_dmpo import reporting
+
+# name -> lerobot-train --policy.* overrides (the defaults of DMPOConfig otherwise)
+VARIANTS: dict[str, list[str]] = {
+    "default": [],
+    "logit_normal": ["--policy.time_sampler=logit_normal"],
+    "uniform": ["--policy.time_sampler=uniform"],
+    "uniform_interval": ["--policy.time_sampler=uniform_interval"],
+    "logit_normal_one_step_0.25": ["--policy.time_sampler=logit_normal", "--policy.one_step_fraction=0.25"],
+    "flow_ratio_0.25": ["--policy.flow_ratio=0.25"],
+    "adaptive_p_0": ["--policy.adaptive_loss_p=0.0"],
+    "no_dispersive": ["--policy.dispersive_variant=none"],
+    "no_ema": ["--policy.use_ema=false"],
+    "horizon_16": ["--policy.horizon=16", "--policy.n_action_steps=8"],
+    "n_action_steps_2": ["--policy.n_action_steps=2"],
+    "n_obs_steps_2": ["--policy.n_obs_steps=2", "--policy.horizon=9"],
+    "lr_1e-3": ["--policy.optimizer_lr=1e-3"],
+    "wide_512x4": ["--policy.hidden_dim=512", "--policy.num_blocks=4"],
+    "finite_difference": ["--policy.target_method=finite_difference"],
+}
+
+
+def train(args, name: str, data: Path, out: Path, steps: int) -> dict:
+    run_dir = out / f"{name}_{steps}"
+    ckpt = run_dir / "checkpoints" / "last" / "pretrained_model"
+    log = out / "logs" / f"train_{name}_{steps}.log"
+    if not ckpt.exists():
+        if run_dir.exists():
+            import shutil
+
+            shutil.rmtree(run_dir)
+        reporting.run_logged([
+            "lerobot-train", "--policy.type=dmpo", "--policy.device=cpu", "--policy.push_to_hub=false",
+            f"--dataset.repo_id=local/{args.task}", f"--dataset.root={data}", f"--output_dir={run_dir}",
+            f"--steps={steps}", f"--batch_size={args.batch_size}", f"--save_freq={steps}",
+            f"--log_freq={max(1, steps // 20)}", "--num_workers=0", "--trackio.enable=false", f"--seed={args.seed}",
+            *VARIANTS[name],
+        ], log, threads=1)
+    rows = reporting.parse_train_log(log.read_text(errors="replace"))
+    return {"checkpoint": str(ckpt), "train_rows": rows}
+
+
+def evaluate(args, data: Path, ckpt: str, out_dir: Path, steps: int) -> dict:
+    if not (out_dir / "eval_info.json").exists():
+        reporting.run_logged([
+            "lerobot-eval", f"--policy.path={ckpt}", f"--env.type={reporting_suite(args.task)}",
+            f"--env.task={args.task}", f"--eval.n_episodes={args.eval_episodes}", "--eval.batch_size=1",
+            "--policy.device=cpu", f"--policy.num_inference_steps={steps}", f"--output_dir={out_dir}",
+            f"--seed={reporting.held_out_seed(args.seed)}",
+        ], out_dir.parent / "logs" / f"eval_{out_dir.name}.log", threads=1)
+    info = reporting.read_eval_info(out_dir)
+    info["seeds"] = reporting.check_held_out(data, out_dir)
+    return info
+
+
+def reporting_suite(task: str) -> str:
+    from lerobot_dmpo.envs import get_task
+
+    return get_task(task).suite
+
+
+def run_variant(args, name: str, data: Path, out: Path, steps: int) -> dict:
+    tr = train(args, name, data, out, steps)
+    res = {"variant": name, "train_steps": steps, "overrides": VARIANTS[name]}
+    for k in (1, 4):
+        res[f"{k}-step"] = evaluate(args, data, tr["checkpoint"], out / f"eval_{name}_{steps}_k{k}", k)
+    last = tr["train_rows"][-1] if tr["train_rows"] else {}
+    res["final_meanflow_loss"] = last.get("meanflow_loss")
+    print(f"{name:28s} steps {steps:5d}  1-step {res['1-step']['success_rate']:.0%}  "
+          f"4-step {res['4-step']['success_rate']:.0%}", flush=True)
+    return res
+
+
+def write(out: Path, args, results: list[dict]) -> None:
+    from lerobot_dmpo.reporting import plot_bars
+
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
+    n = args.eval_episodes
+    lines = [
+        f"# BC study on {args.task}: {args.demos} demonstrations (env seeds {args.seed}-{args.seed + args.demos - 1}), "
+        f"batch {args.batch_size}, `lerobot-eval` over {n} held-out episodes per cell "
+        f"(env seeds {reporting.held_out_seed(args.seed)}-{reporting.held_out_seed(args.seed) + n - 1}), "
+        "95% Wilson intervals", "",
+        "| variant | overrides | train steps | 1 step | 4 steps (same checkpoint) | 4 - 1 (points) |",
+        "|---|---|---:|---|---|---:|",
+    ]
+    for r in results:
+        one, four = r["1-step"], r["4-step"]
+        cell = [f"{e['success_rate']:.0%} [{e['ci95'][0]:.0%}, {e['ci95'][1]:.0%}]" for e in (one, four)]
+        lines.append(f"| {r['variant']} | {' '.join(r['overrides']) or '(defaults)'} | {r['train_steps']} | "
+                     f"{cell[0]} | {cell[1]} | {100 * (four['success_rate'] - one['success_rate']):+.0f} |")
+    (out / "results.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    labels, values, errors = [], [], []
+    for r in results:
+        for k in (1, 4):
+            e = r[f"{k}-step"]
+            labels.append(f"{r['variant']}\n{r['train_steps']} {k}-step")
+            values.append(e["success_rate"])
+            errors.append(tuple(e["ci95"]))
+    plot_bars(out / f"one_vs_four_{args.task}.png", labels, values, ylabel="success rate", errors=errors,
+              title=f"{args.task}: 1 vs 4 MeanFlow steps, same checkpoint ({n} held-out episodes)", ylim=(0, 1.05))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="PickCube-v1")
+    p.add_argument("--demos", type=int, default=100)
+    p.add_argument("--steps", default="3000", help="comma-separated training budgets (a learning curve)")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--eval-episodes", type=int, default=100)
+    p.add_argument("--variants", default="default,logit_normal")
+    p.add_argument("--parallel", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="outputs/benchmarks/bc_study")
+    p.add_argument("--list", action="store_true", help="print the variants and exit")
+    args = p.parse_args()
+    if args.list:
+        for k, v in VARIANTS.items():
+            print(f"{k:28s} {' '.join(v) or '(defaults)'}")
+        return
+    names = args.variants.split(",")
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
+    out = Path(args.out).resolve() / args.task
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    data = out / "data"
+    if not data.exists():
+        reporting.run_logged(["dmpo-record", "--task", args.task, "--root", str(data), "--n-episodes",
+                              str(args.demos), "--seed", str(args.seed), "--only-success"],
+                             out / "logs" / "record.log", threads=1)
+    jobs = [(n, int(s)) for s in args.steps.split(",") for n in names]
+    with ThreadPoolExecutor(max_workers=args.parallel) as pool:
+        results = list(pool.map(lambda job: run_variant(args, job[0], data, out, job[1]), jobs))
+    write(out, args, results)
+
+
+if __name__ == "__main__":
+    main()
