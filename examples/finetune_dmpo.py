@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 import lerobot_dmpo  # noqa: F401  (registers the dmpo policy type)
 from torchrl_ext.actors import DMPOActor, make_dmpo_critic
-from torchrl_ext.envs import make_dmpo_env
+from torchrl_ext.envs import executed_env_steps, make_dmpo_env
 from torchrl_ext.finetune import evaluate, save_lerobot_checkpoint
 from torchrl_ext.objectives.dmpo import BCSchedule, DMPOLoss
 from torchrl_ext.testing import tiny_dmpo_policy
@@ -134,7 +134,7 @@ def main(args: Args) -> None:
         log = {
             "kl": kl, "clip_frac": float(out["clip_fraction"]),
             "expl_var": float(out["explained_variance"].mean()), "v_loss": float(out["loss_critic"]),
-            "fps": data.numel() * actor.n_action_steps / (time.perf_counter() - t0 + 1e-9),
+            "fps": executed_env_steps(data) / (time.perf_counter() - t0 + 1e-9),
         }
         if done.any():
             log["return"] = float(data["next", "episode_reward"].squeeze(-1)[done].mean())
@@ -142,7 +142,7 @@ def main(args: Args) -> None:
         if it % args.eval_every == 0:
             log.update(evaluate(actor, eval_env, args.eval_episodes, seed=10_000))
         t0 = time.perf_counter()
-        bar.update(data.numel() * actor.n_action_steps)
+        bar.update(executed_env_steps(data))
         bar.set_postfix({k: f"{v:.3g}" for k, v in log.items()})
     bar.close()
     collector.shutdown()

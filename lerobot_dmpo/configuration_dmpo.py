@@ -50,6 +50,7 @@ class DMPOConfig(PreTrainedConfig):
         image_embed_dim: per-camera output size of the ViT.
         random_shift_pad: pixels of random-shift augmentation on images during training (0: off).
         time_sampler / logit_normal_mean / logit_normal_std: distribution of training times.
+        uniform_time_fraction: with ``logit_normal``, the fraction of each batch drawn uniformly instead.
         flow_ratio: fraction of each batch trained with ``r = t`` (plain flow matching pairs).
         one_step_fraction: fraction of each batch trained on the one-step query ``(t, r) = (1, 0)``.
         target_method: ``"jvp"`` (exact) or ``"finite_difference"`` MeanFlow target.
@@ -104,6 +105,7 @@ class DMPOConfig(PreTrainedConfig):
     time_sampler: str = MeanFlowLossConfig.time_sampler
     logit_normal_mean: float = MeanFlowLossConfig.logit_normal_mean
     logit_normal_std: float = MeanFlowLossConfig.logit_normal_std
+    uniform_time_fraction: float = MeanFlowLossConfig.uniform_time_fraction
     flow_ratio: float = MeanFlowLossConfig.flow_ratio
     one_step_fraction: float = MeanFlowLossConfig.one_step_fraction
     target_method: str = MeanFlowLossConfig.target_method
@@ -181,6 +183,7 @@ class DMPOConfig(PreTrainedConfig):
             time_sampler=self.time_sampler,
             logit_normal_mean=self.logit_normal_mean,
             logit_normal_std=self.logit_normal_std,
+            uniform_time_fraction=self.uniform_time_fraction,
             flow_ratio=1.0 if self.generator == "flow_matching" else self.flow_ratio,
             one_step_fraction=0.0 if self.generator == "flow_matching" else self.one_step_fraction,
             target_method=self.target_method,

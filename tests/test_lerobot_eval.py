@@ -210,3 +210,12 @@ def test_env_config_contract():
         assert vec.render()[0].shape == (16, 16, 3)
     finally:
         vec.close()
+    # --env.state_as_env_state=true: the state is also observation.environment_state (LeRobot's diffusion)
+    cfg = GymRoboticsEnvConfig(task="FetchReach-v4", episode_length=3, render_mode=None, state_as_env_state=True)
+    assert env_to_policy_features(cfg)["observation.environment_state"].shape == (13,)
+    vec = make_env(cfg, n_envs=1)["FetchReach-v4"][0]
+    try:
+        obs, _ = vec.reset(seed=[0])
+        np.testing.assert_array_equal(obs["observation.environment_state"], obs["observation.state"])
+    finally:
+        vec.close()

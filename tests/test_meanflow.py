@@ -235,3 +235,20 @@ def test_one_step_fraction_trains_the_one_jump_query():
     assert ((t0 - r0) > 0.9).float().mean().item() < 2e-3
     with pytest.raises(ValueError, match="one_step_fraction"):
         MeanFlowLossConfig(flow_ratio=0.8, one_step_fraction=0.3)
+
+
+def test_uniform_interval_and_mixture_samplers_cover_long_jumps():
+    g = torch.Generator().manual_seed(0)
+    t, r = sample_times(40000, MeanFlowLossConfig(time_sampler="uniform_interval", flow_ratio=0.0), generator=g)
+    assert torch.all((r >= 0) & (r <= t) & (t <= 1))
+    h = t - r
+    # h ~ U(0, 1): its deciles are evenly spaced, long jumps included
+    torch.testing.assert_close(torch.quantile(h, torch.tensor([0.1, 0.5, 0.9])), torch.tensor([0.1, 0.5, 0.9]),
+                               atol=0.01, rtol=0)
+    mix = MeanFlowLossConfig(uniform_time_fraction=0.5, flow_ratio=0.0)
+    t_mix, _ = sample_times(40000, mix, generator=torch.Generator().manual_seed(0))
+    t_ln, _ = sample_times(40000, MeanFlowLossConfig(flow_ratio=0.0), generator=torch.Generator().manual_seed(0))
+    # half the batch uniform: far more samples with t near 1 (where the one-step jump starts)
+    assert (t_mix > 0.9).float().mean() > 5 * (t_ln > 0.9).float().mean()
+    with pytest.raises(ValueError, match="uniform_time_fraction"):
+        MeanFlowLossConfig(time_sampler="uniform", uniform_time_fraction=0.5)

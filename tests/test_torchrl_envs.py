@@ -92,6 +92,8 @@ def test_success_terminates_and_time_limit():
 def test_observation_history_with_catframes():
     actor = _actor(horizon=4, n_action_steps=2, n_obs_steps=2)
     env = make_dmpo_env("toy_reach", actor)
+    env.set_seed(0)  # seeded: an unseeded start could reach the goal at once and end the rollout early
+    torch.manual_seed(0)
     ro = env.rollout(4, actor)
     assert ro["observation.state"].shape == (4, 2, 4)
     obs = ro["observation.state"]
@@ -101,6 +103,26 @@ def test_observation_history_with_catframes():
     # intermediate state after the first of the 2 executed actions, not decision 0's observation
     torch.testing.assert_close(obs[1], ro["next", "observation.state"][0])
     assert not torch.allclose(obs[1, 0], obs[0, 1])
+
+
+def test_executed_env_steps_count_chunks_cut_short():
+    from torchrl.collectors import Collector
+
+    from torchrl_ext.envs import executed_env_steps
+
+    actor = _actor(n_action_steps=2)
+    # 5 env steps per episode = 3 decisions (2 + 2 + 1): 6 decisions are 2 episodes, 10 env steps
+    env = make_dmpo_env(task_env_factory("toy_reach", max_episode_steps=5, reward_type="sparse", success_radius=0.0),
+                        actor)
+    env.set_seed(0)
+    torch.manual_seed(0)
+    collector = Collector(env, actor, frames_per_batch=6, total_frames=6)
+    data = next(iter(collector))
+    collector.shutdown()
+    assert int(data["next", "done"].sum()) == 2
+    assert executed_env_steps(data) == 10 and data.numel() * actor.n_action_steps == 12
+    with pytest.raises(KeyError, match="elapsed_steps"):
+        executed_env_steps(data.exclude(("next", "elapsed_steps")))
 
 
 def test_parallel_env_and_collector():

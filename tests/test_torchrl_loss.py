@@ -190,6 +190,27 @@ def test_dispersive_term(bundle):
     assert torch.isfinite(loss2(td)["loss_dispersive"])
 
 
+@pytest.mark.parametrize("layer", ["obs_embedding", "mid"])
+def test_dispersive_coefficient_scheduled_up_from_zero_switches_the_term_on(bundle, layer):
+    actor, _, loss = _loss(bundle, dispersive_coeff=0.0, dispersive_layer=layer)
+    td = _batch(actor, 16)
+    assert loss(td)["loss_dispersive"].item() == 0.0
+    loss.dispersive_coeff.fill_(0.5)  # what a schedule of the buffer does
+    out = loss(td)
+    assert out["loss_dispersive"].abs().item() > 0
+    out["loss_dispersive"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.model.parameters())
+
+
+@pytest.mark.parametrize("num_steps", [1, 2])
+def test_in_keys_name_everything_get_dist_reads(bundle, num_steps):
+    actor, _, loss = _loss(bundle, num_steps)
+    assert actor.noise_key in loss.in_keys
+    assert (actor.chain_key in loss.in_keys) == (num_steps > 1)
+    td = _batch(actor, 8)
+    loss(td.select(*loss.in_keys, "advantage", "value_target", strict=False))  # enough to compute the loss
+
+
 def test_non_dmpo_actor_and_checkpoint_raise(bundle, tmp_path):
     critic = ValueOperator(MLP(in_features=4, out_features=1, num_cells=[8]), in_keys=["observation.state"])
     with pytest.raises(TypeError, match="DMPOActor"):

@@ -60,6 +60,7 @@ __all__ = [
     "task_env_factory",
 ]
 
+ELAPSED_KEY = "elapsed_steps"
 SUCCESS_KEY = "is_success"
 
 
@@ -122,6 +123,8 @@ class LeRobotGymEnv(EnvBase):
             else:
                 specs[key] = Unbounded(value.shape, dtype=torch.float32, device=self.device)
         specs[SUCCESS_KEY] = Categorical(2, (1,), dtype=torch.bool, device=self.device)
+        # env steps since the reset: next - current = env steps one (chunk) step really executed
+        specs[ELAPSED_KEY] = Unbounded((1,), dtype=torch.int64, device=self.device)
         self.observation_spec = Composite(specs, device=self.device)
         aspace = self._env.action_space
         self.action_spec = Bounded(
@@ -139,12 +142,13 @@ class LeRobotGymEnv(EnvBase):
     def _obs_td(self, obs: dict[str, Any], success: bool) -> dict[str, torch.Tensor]:
         out = {k: v.to(self.device, torch.float32) for k, v in _lerobot_obs(obs).items()}
         out[SUCCESS_KEY] = torch.tensor([bool(success)], device=self.device)
+        out[ELAPSED_KEY] = torch.tensor([self._elapsed], dtype=torch.int64, device=self.device)
         return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         seed, self._seed = self._seed, None
         obs, info = self._env.reset(seed=seed)
-        self._elapsed = 0
+        self._elapsed = 0  # before _obs_td, which reports it
         false = torch.zeros(1, dtype=torch.bool, device=self.device)
         return TensorDict(
             {**self._obs_td(obs, info.get(SUCCESS_KEY, False)), "done": false, "terminated": false.clone(),
@@ -402,6 +406,16 @@ def make_dmpo_env(
     if check:
         actor.check_env(env)
     return env
+
+
+def executed_env_steps(data: TensorDictBase) -> int:
+    """Env steps a batch of collected (chunk) steps really executed: a chunk cut short by the end of an
+    episode counts the steps it ran, not ``n_action_steps`` (from ``elapsed_steps``, which
+    :class:`LeRobotGymEnv` reports)."""
+    if ("next", ELAPSED_KEY) not in data.keys(True, True):
+        raise KeyError(f"the collected data has no ('next', {ELAPSED_KEY!r}); build the env with make_dmpo_env "
+                       "over a LeRobotGymEnv (which counts env steps)")
+    return int((data["next", ELAPSED_KEY] - data[ELAPSED_KEY]).sum())
 
 
 def _history_transforms(keys: Sequence[str], n: int) -> list[Transform]:

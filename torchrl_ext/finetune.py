@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import pickle
 import shutil
@@ -151,19 +150,22 @@ def _save_checkpoint(out_dir: Path, iteration: int, actor, training_state: dict[
 # ----------------------------------------------------------------------------- evaluation
 @torch.no_grad()
 def evaluate(actor, env, num_episodes: int, seed: int) -> dict[str, float]:
-    """Evaluate the actor on an unbatched env, episode ``i`` on env seed ``seed + i``, two ways:
+    """Evaluate the actor on an unbatched env, episode ``i`` on env seed ``seed + i``:
 
-    * ``eval_success`` / ``eval_return``: deterministic, ``e = 0`` and no exploration noise;
-    * ``eval_sampled_success`` / ``eval_sampled_return``: as ``lerobot-eval`` runs the saved
-      checkpoint, ``e ~ N(0, I)`` (seeded per episode, from its own generator so the training RNG
-      stream does not depend on how often one evaluates) and no exploration noise.
+    * ``eval_success`` / ``eval_return``: deterministic (a DMPO actor: ``e = 0`` and no exploration
+      noise; any other TorchRL actor: its deterministic action, e.g. a Gaussian's mean);
+    * for a :class:`~torchrl_ext.actors.DMPOActor` also ``eval_sampled_success`` /
+      ``eval_sampled_return``: as ``lerobot-eval`` runs the saved checkpoint, ``e ~ N(0, I)`` (seeded
+      per episode from its own generator, so the training RNG stream does not depend on how often one
+      evaluates) and no exploration noise.
     """
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from .actors import SampledNoisePolicy
+    from .actors import DMPOActor, SampledNoisePolicy
 
     out: dict[str, float] = {}
-    for prefix, sampled in (("eval", False), ("eval_sampled", True)):
+    modes = (("eval", False), ("eval_sampled", True)) if isinstance(actor, DMPOActor) else (("eval", False),)
+    for prefix, sampled in modes:
         successes, returns, lengths = [], [], []
         for i in range(num_episodes):
             env.set_seed(seed + i)
@@ -282,6 +284,8 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
 
     from lerobot_dmpo.envs.tasks import held_out_seed
 
+    from .envs import executed_env_steps
+
     torch.set_num_threads(cfg.torch_threads)
     out_dir = Path(cfg.output_dir)
     last = out_dir / "checkpoints" / "last"
@@ -355,9 +359,9 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     summary: dict[str, Any] = {"initial_eval": history.get("initial_eval")}
     if remaining > 0:
         env.set_seed(cfg.seed + iteration)
-        total_frames = math.ceil(remaining / n_exec / frames_per_batch) * frames_per_batch
-        collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=total_frames,
-                              device=cfg.device)
+        # Collect until the executed env steps reach the budget (chunks cut short by an episode's end
+        # execute fewer than n_action_steps, so the number of batches is not known in advance).
+        collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=-1, device=cfg.device)
         buffer = ReplayBuffer(storage=LazyTensorStorage(frames_per_batch), sampler=SamplerWithoutReplacement(),
                               batch_size=minibatch)
         bar = tqdm(total=cfg.total_env_steps, initial=env_steps, unit="step", disable=not cfg.progress,
@@ -366,7 +370,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
         try:
             for data in collector:
                 iteration += 1
-                steps = int(data.numel()) * n_exec
+                steps = executed_env_steps(data)
                 env_steps += steps
                 if cfg.reward_scale != 1.0:
                     data["next", "reward"] = data["next", "reward"] * cfg.reward_scale

@@ -28,6 +28,8 @@ VARIANTS: dict[str, list[str]] = {
     "logit_normal": ["--policy.time_sampler=logit_normal"],
     "uniform": ["--policy.time_sampler=uniform"],
     "uniform_interval": ["--policy.time_sampler=uniform_interval"],
+    "mix_0.5": ["--policy.time_sampler=logit_normal", "--policy.uniform_time_fraction=0.5"],
+    "mix_0.25": ["--policy.time_sampler=logit_normal", "--policy.uniform_time_fraction=0.25"],
     "logit_normal_one_step_0.25": ["--policy.time_sampler=logit_normal", "--policy.one_step_fraction=0.25"],
     "flow_ratio_0.25": ["--policy.flow_ratio=0.25"],
     "adaptive_p_0": ["--policy.adaptive_loss_p=0.0"],
@@ -42,10 +44,14 @@ VARIANTS: dict[str, list[str]] = {
 }
 
 
-def train(args, name: str, data: Path, out: Path, steps: int) -> dict:
-    run_dir = out / f"{name}_{steps}"
+def _tag(name: str, steps: int, train_seed: int) -> str:
+    return f"{name}_{steps}" + (f"_s{train_seed}" if train_seed else "")
+
+
+def train(args, name: str, data: Path, out: Path, steps: int, train_seed: int) -> dict:
+    run_dir = out / _tag(name, steps, train_seed)
     ckpt = run_dir / "checkpoints" / "last" / "pretrained_model"
-    log = out / "logs" / f"train_{name}_{steps}.log"
+    log = out / "logs" / f"train_{_tag(name, steps, train_seed)}.log"
     if not ckpt.exists():
         if run_dir.exists():
             import shutil
@@ -55,11 +61,23 @@ def train(args, name: str, data: Path, out: Path, steps: int) -> dict:
             "lerobot-train", "--policy.type=dmpo", "--policy.device=cpu", "--policy.push_to_hub=false",
             f"--dataset.repo_id=local/{args.task}", f"--dataset.root={data}", f"--output_dir={run_dir}",
             f"--steps={steps}", f"--batch_size={args.batch_size}", f"--save_freq={steps}",
-            f"--log_freq={max(1, steps // 20)}", "--num_workers=0", "--trackio.enable=false", f"--seed={args.seed}",
+            f"--log_freq={max(1, steps // 20)}", "--num_workers=0", "--trackio.enable=false", f"--seed={train_seed}",
             *VARIANTS[name],
         ], log, threads=1)
-    rows = reporting.parse_train_log(log.read_text(errors="replace"))
-    return {"checkpoint": str(ckpt), "train_rows": rows}
+    text = log.read_text(errors="replace")
+    rows = reporting.parse_train_log(text)
+    return {"checkpoint": str(ckpt), "train_rows": rows, "train_wall_s": _train_seconds(text)}
+
+
+def _train_seconds(text: str) -> float | None:
+    """Wall time of a finished ``lerobot-train`` run from its progress bar (``[mm:ss<``)."""
+    import re
+
+    stamps = re.findall(r"\[(?:(\d+):)?(\d+):(\d+)<", text)
+    if not stamps:
+        return None
+    h, m, s = stamps[-1]
+    return int(h or 0) * 3600 + int(m) * 60 + int(s)
 
 
 def evaluate(args, data: Path, ckpt: str, out_dir: Path, steps: int) -> dict:
@@ -81,14 +99,15 @@ def reporting_suite(task: str) -> str:
     return get_task(task).suite
 
 
-def run_variant(args, name: str, data: Path, out: Path, steps: int) -> dict:
-    tr = train(args, name, data, out, steps)
-    res = {"variant": name, "train_steps": steps, "overrides": VARIANTS[name]}
+def run_variant(args, name: str, data: Path, out: Path, steps: int, train_seed: int) -> dict:
+    tr = train(args, name, data, out, steps, train_seed)
+    res = {"variant": name, "train_steps": steps, "train_seed": train_seed, "overrides": VARIANTS[name],
+           "train_wall_s": tr["train_wall_s"]}
     for k in (1, 4):
-        res[f"{k}-step"] = evaluate(args, data, tr["checkpoint"], out / f"eval_{name}_{steps}_k{k}", k)
+        res[f"{k}-step"] = evaluate(args, data, tr["checkpoint"], out / f"eval_{_tag(name, steps, train_seed)}_k{k}", k)
     last = tr["train_rows"][-1] if tr["train_rows"] else {}
     res["final_meanflow_loss"] = last.get("meanflow_loss")
-    print(f"{name:28s} steps {steps:5d}  1-step {res['1-step']['success_rate']:.0%}  "
+    print(f"{name:28s} steps {steps:5d} seed {train_seed}  1-step {res['1-step']['success_rate']:.0%}  "
           f"4-step {res['4-step']['success_rate']:.0%}", flush=True)
     return res
 
@@ -103,21 +122,23 @@ def write(out: Path, args, results: list[dict]) -> None:
         f"batch {args.batch_size}, `lerobot-eval` over {n} held-out episodes per cell "
         f"(env seeds {reporting.held_out_seed(args.seed)}-{reporting.held_out_seed(args.seed) + n - 1}), "
         "95% Wilson intervals", "",
-        "| variant | overrides | train steps | 1 step | 4 steps (same checkpoint) | 4 - 1 (points) |",
-        "|---|---|---:|---|---|---:|",
+        "| variant | overrides | train steps | train seed | train wall | 1 step | 4 steps (same checkpoint) | 4 - 1 (points) |",
+        "|---|---|---:|---:|---:|---|---|---:|",
     ]
     for r in results:
         one, four = r["1-step"], r["4-step"]
         cell = [f"{e['success_rate']:.0%} [{e['ci95'][0]:.0%}, {e['ci95'][1]:.0%}]" for e in (one, four)]
+        wall = f"{r['train_wall_s'] / 60:.1f} min" if r.get("train_wall_s") else "-"
         lines.append(f"| {r['variant']} | {' '.join(r['overrides']) or '(defaults)'} | {r['train_steps']} | "
-                     f"{cell[0]} | {cell[1]} | {100 * (four['success_rate'] - one['success_rate']):+.0f} |")
+                     f"{r['train_seed']} | {wall} | {cell[0]} | {cell[1]} | "
+                     f"{100 * (four['success_rate'] - one['success_rate']):+.0f} |")
     (out / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     labels, values, errors = [], [], []
     for r in results:
         for k in (1, 4):
             e = r[f"{k}-step"]
-            labels.append(f"{r['variant']}\n{r['train_steps']} {k}-step")
+            labels.append(f"{r['variant']}\n{r['train_steps']} s{r['train_seed']} K={k}")
             values.append(e["success_rate"])
             errors.append(tuple(e["ci95"]))
     plot_bars(out / f"one_vs_four_{args.task}.png", labels, values, ylabel="success rate", errors=errors,
@@ -133,7 +154,8 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=100)
     p.add_argument("--variants", default="default,logit_normal")
     p.add_argument("--parallel", type=int, default=2)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="recording seed (evaluation: seed + 1,000,000)")
+    p.add_argument("--train-seeds", default="0", help="comma-separated lerobot-train seeds")
     p.add_argument("--out", default="outputs/benchmarks/bc_study")
     p.add_argument("--list", action="store_true", help="print the variants and exit")
     args = p.parse_args()
@@ -152,9 +174,15 @@ def main() -> None:
         reporting.run_logged(["dmpo-record", "--task", args.task, "--root", str(data), "--n-episodes",
                               str(args.demos), "--seed", str(args.seed), "--only-success"],
                              out / "logs" / "record.log", threads=1)
-    jobs = [(n, int(s)) for s in args.steps.split(",") for n in names]
+    jobs = [(n, int(s), int(seed)) for s in args.steps.split(",") for seed in args.train_seeds.split(",")
+            for n in names]
     with ThreadPoolExecutor(max_workers=args.parallel) as pool:
-        results = list(pool.map(lambda job: run_variant(args, job[0], data, out, job[1]), jobs))
+        results = list(pool.map(lambda job: run_variant(args, job[0], data, out, job[1], job[2]), jobs))
+    previous = out / "results.json"
+    if previous.exists():  # keep the rows of earlier invocations (other variants / budgets / seeds)
+        done = {(r["variant"], r["train_steps"], r.get("train_seed", 0)) for r in results}
+        results = [r for r in json.loads(previous.read_text())
+                   if (r["variant"], r["train_steps"], r.get("train_seed", 0)) not in done] + results
     write(out, args, results)
 
 

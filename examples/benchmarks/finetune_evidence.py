@@ -45,9 +45,7 @@ import sys
 import time
 from pathlib import Path
 
-from lerobot_dmpo.reporting import lerobot_eval, prepare_output_dir, run_logged
-
-EVAL_SEED_OFFSET = 1_000_000  # dmpo-finetune evaluates on seeds cfg.seed + 1_000_000 + i
+from lerobot_dmpo.reporting import held_out_seed, lerobot_eval, prepare_output_dir, run_logged
 
 # dmpo-finetune options found by short probes on FetchReach-v4 / FetchPickAndPlace-v4; any of them
 # can be overridden with --dmpo-arg=--name=value.
@@ -333,7 +331,7 @@ def main(argv: list[str] | None = None) -> dict:
     out = prepare_output_dir(args.out, args.overwrite)
     t_total = time.perf_counter()
     times: dict[str, float] = {}
-    eval_seed = args.seed + EVAL_SEED_OFFSET
+    eval_seed = held_out_seed(args.seed)  # what dmpo-finetune evaluates on
     command = "python examples/benchmarks/finetune_evidence.py " + " ".join(sys.argv[1:] if argv is None else argv)
 
     # 1. demonstrations

@@ -29,22 +29,18 @@ from lerobot_dmpo.configuration_dmpo import DMPOConfig
 from lerobot_dmpo.modeling_dmpo import DMPOModel
 
 HORIZON = 8
+LN = {"time_sampler": "logit_normal"}
 VARIANTS: dict[str, dict] = {
-    "default": {},
-    "one_step_fraction 0.1": {"one_step_fraction": 0.1},
-    "one_step_fraction 0.25": {"one_step_fraction": 0.25},
-    "uniform times": {"time_sampler": "uniform"},
-    "uniform + one_step 0.25": {"time_sampler": "uniform", "one_step_fraction": 0.25},
-    "uniform_interval times": {"time_sampler": "uniform_interval"},
-    "uniform_interval + flow_ratio 0.25": {"time_sampler": "uniform_interval", "flow_ratio": 0.25},
-    "uniform + flow_ratio 0.25": {"time_sampler": "uniform", "flow_ratio": 0.25},
-    "uniform + p 0": {"time_sampler": "uniform", "adaptive_loss_p": 0.0},
-    "flow_ratio 0.25": {"flow_ratio": 0.25},
-    "flow_ratio 0.25 + one_step 0.25": {"flow_ratio": 0.25, "one_step_fraction": 0.25},
-    "adaptive p 0 (MSE)": {"adaptive_loss_p": 0.0},
-    "p 0 + one_step 0.25": {"adaptive_loss_p": 0.0, "one_step_fraction": 0.25},
-    "finite-difference target": {"target_method": "finite_difference"},
-    "no dispersive loss": {"dispersive_variant": "none"},
+    "logit_normal (MeanFlow paper)": LN,
+    "logit_normal + one_step_fraction 0.1": {**LN, "one_step_fraction": 0.1},
+    "logit_normal + one_step_fraction 0.25": {**LN, "one_step_fraction": 0.25},
+    "logit_normal + flow_ratio 0.25": {**LN, "flow_ratio": 0.25},
+    "logit_normal + adaptive p 0 (MSE)": {**LN, "adaptive_loss_p": 0.0},
+    "logit_normal + 50% uniform": {**LN, "uniform_time_fraction": 0.5},
+    "uniform": {"time_sampler": "uniform"},
+    "uniform + one_step_fraction 0.25": {"time_sampler": "uniform", "one_step_fraction": 0.25},
+    "uniform + adaptive p 0": {"time_sampler": "uniform", "adaptive_loss_p": 0.0},
+    "uniform_interval": {"time_sampler": "uniform_interval"},
 }
 
 

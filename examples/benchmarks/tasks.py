@@ -31,9 +31,9 @@ policy needs two), so the state vector is given twice:
   dataset and adds ``observation.environment_state`` = ``observation.state``, then
   ``recompute_stats``; ``--policy.normalization_mapping`` adds ``ENV: MIN_MAX`` (LeRobot's diffusion
   mapping has no ENV entry and would feed it raw);
-* evaluation: ``lerobot-eval`` itself, run through this file with ``--env.type=<suite>_envstate``,
-  a subclass of the plugin's env config whose env also returns ``environment_state`` (a copy of
-  ``agent_pos``), which LeRobot's ``preprocess_observation`` maps to ``observation.environment_state``.
+* evaluation: ``lerobot-eval`` with the plugin's ``--env.state_as_env_state=true``, whose env also
+  returns ``environment_state`` (a copy of ``agent_pos``), which LeRobot maps to
+  ``observation.environment_state``.
 
 Run (the defaults took 33 minutes on 2 shared CPU cores, where LeRobotDataset loading, ~5 ms per sample,
 is most of a training step; see ``--help``)::
@@ -58,7 +58,6 @@ from pathlib import Path
 from lerobot_dmpo import reporting
 
 HERE = Path(__file__).resolve().parent
-ENV_STATE_FLAG = "--lerobot-eval-with-env-state"  # internal: run lerobot-eval with the *_envstate env types
 DEFAULT_TASKS = ("PickCube-v1", "FetchPickAndPlace-v4")
 DIFFUSION_DOWN_DIMS = (64, 128, 256)
 DIFFUSION_EVAL_STEPS = 10  # DDIM steps at evaluation
@@ -77,7 +76,7 @@ class BenchMethod:
     run: str  # which training run (train_flags) provides the checkpoint
     nfe: int  # network evaluations per action chunk
     eval_args: tuple[str, ...] = ()  # extra lerobot-eval flags
-    env_state: bool = False  # evaluate with the *_envstate env type (state also as environment_state)
+    env_state: bool = False  # evaluate with --env.state_as_env_state=true (state also as environment_state)
 
 
 METHODS: dict[str, BenchMethod] = {m.key: m for m in (
@@ -144,7 +143,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--jobs", type=int, default=2,
                    help="training/eval chains run in parallel (each single-threaded); >1 inflates the wall times")
     p.add_argument("--seed", type=int, default=0, help="recording and training seed (eval seed: --eval-seed)")
-    p.add_argument("--eval-seed", type=int, default=1000, help="lerobot-eval --seed (same env seeds for every method)")
+    p.add_argument("--eval-seed", type=int, default=None,
+                   help="lerobot-eval --seed, the same env seeds for every method [seed + 1,000,000: disjoint from "
+                        "the recording's seed + i]")
     p.add_argument("--quick", action="store_true", help="tiny smoke sizes (numbers mean nothing)")
     args = p.parse_args(argv)
     defaults = {"episodes": (100, 4), "steps": (1200, 20), "batch_size": (32, 8), "eval_episodes": (50, 2),
@@ -154,6 +155,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             setattr(args, name, quick if args.quick else full)
     if args.out is None:
         args.out = Path("outputs/bench_tasks_quick" if args.quick else "outputs/bench_tasks")
+    if args.eval_seed is None:
+        args.eval_seed = reporting.held_out_seed(args.seed)
+    elif args.eval_seed <= args.seed + args.episodes and args.eval_seed + args.eval_episodes > args.seed:
+        p.error(f"--eval-seed {args.eval_seed} overlaps the recording's env seeds {args.seed}-"
+                f"{args.seed + args.episodes - 1}: the evaluation would not be held out")
     for name in ("episodes", "steps", "batch_size", "eval_episodes", "latency_repeats", "threads", "jobs"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
@@ -269,12 +275,10 @@ def evaluate(task: str, method: BenchMethod, ckpt: str, args) -> dict:
     if out_dir.exists():
         shutil.rmtree(out_dir)
     suite = get_task(task).suite
-    flags = [f"--policy.path={ckpt}", f"--env.type={suite}_envstate" if method.env_state else f"--env.type={suite}",
-             f"--env.task={task}", f"--eval.n_episodes={args.eval_episodes}", "--eval.batch_size=1",
-             "--policy.device=cpu", f"--output_dir={out_dir}", f"--seed={args.eval_seed}",
-             "--env.render_mode=null", *method.eval_args]
-    cmd = [sys.executable, str(Path(__file__).resolve()), ENV_STATE_FLAG, *flags] if method.env_state \
-        else ["lerobot-eval", *flags]
+    cmd = ["lerobot-eval", f"--policy.path={ckpt}", f"--env.type={suite}", f"--env.task={task}",
+           f"--eval.n_episodes={args.eval_episodes}", "--eval.batch_size=1", "--policy.device=cpu",
+           f"--output_dir={out_dir}", f"--seed={args.eval_seed}", "--env.render_mode=null",
+           *(["--env.state_as_env_state=true"] if method.env_state else []), *method.eval_args]
     say(f"{task}/{method.key}: lerobot-eval {args.eval_episodes} episodes")
     wall = reporting.run_logged(cmd, args.out / "logs" / budget_tag(args) / f"eval_{task}_{method.key}.log",
                                 threads=args.threads, verbose=False)
@@ -430,9 +434,8 @@ def write_report(args, rows: list[dict], datasets: dict, meta: dict) -> str:
         f"Evaluated with DDIM-{DIFFUSION_EVAL_STEPS} (the training noising is DDPM-100's; DDIM only changes the "
         "sampler). LeRobot's diffusion needs an image or `observation.environment_state` next to "
         "`observation.state`, so the state vector is given as both: in the training data via "
-        "`lerobot.datasets.dataset_tools.add_features` + `recompute_stats`, in `lerobot-eval` via the env "
-        "types `maniskill_envstate` / `gymnasium_robotics_envstate` defined in this script (the plugin's env, "
-        "plus `environment_state` = `agent_pos`).",
+        "`lerobot.datasets.dataset_tools.add_features` + `recompute_stats`, in `lerobot-eval` via the plugin's "
+        "`--env.state_as_env_state=true` (`environment_state` = a copy of `agent_pos`).",
         "",
         "Columns: success and 95% Wilson interval over the evaluation episodes; avg return = lerobot-eval's "
         "`avg_sum_reward`; ms / chunk = median of `predict_action_chunk` at batch 1 on one real observation of "
@@ -522,76 +525,5 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
-# -- internal entry: lerobot-eval with the state also given as observation.environment_state ---------
-
-
-def _make_env_state_env(task: str, kwargs: dict):
-    """One env of the plugin's task whose observation also carries ``environment_state`` = ``agent_pos``."""
-    import gymnasium as gym
-    import numpy as np
-    from lerobot.envs.utils import FreezeAfterEpisodeEnd
-
-    from lerobot_dmpo.envs import get_task
-
-    class StateAsEnvState(gym.ObservationWrapper):
-        def __init__(self, env):
-            super().__init__(env)
-            spaces = dict(env.observation_space.spaces)
-            spaces["environment_state"] = spaces["agent_pos"]
-            self.observation_space = gym.spaces.Dict(spaces)
-
-        def observation(self, obs):
-            return {**obs, "environment_state": np.array(obs["agent_pos"], copy=True)}
-
-    class BlackRender(gym.Wrapper):
-        def render(self):
-            return np.zeros((16, 16, 3), dtype=np.uint8)
-
-    env = FreezeAfterEpisodeEnd(StateAsEnvState(get_task(task).make_env(**kwargs)))
-    return BlackRender(env) if kwargs.get("render_mode") is None else env
-
-
-def _register_env_state_configs() -> None:
-    """``--env.type=maniskill_envstate`` / ``gymnasium_robotics_envstate``: the plugin's env configs plus
-    an ``observation.environment_state`` feature (a copy of the state), for LeRobot's ``diffusion``."""
-    from dataclasses import dataclass as _dc
-    from functools import partial
-
-    import gymnasium as gym
-    from lerobot.configs import FeatureType, PolicyFeature
-    from lerobot.envs.configs import EnvConfig
-    from lerobot.utils.constants import OBS_ENV_STATE
-
-    from lerobot_dmpo.envs.configs import GymRoboticsEnvConfig, ManiSkillEnvConfig
-
-    class _EnvStateMixin:
-        def __post_init__(self):
-            super().__post_init__()
-            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(self.spec.state_dim,))
-            self.features_map["environment_state"] = OBS_ENV_STATE
-
-        def create_envs(self, n_envs: int, use_async_envs: bool = False):
-            self._check_owning_policy()  # the plugin's policy/env feature check, env_state included
-            fns = [partial(_make_env_state_env, self.task, self.gym_kwargs) for _ in range(n_envs)]
-            vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-            return {self.type: {0: vec}}
-
-    EnvConfig.register_subclass("maniskill_envstate")(_dc(type("ManiSkillEnvStateConfig",
-                                                               (_EnvStateMixin, ManiSkillEnvConfig), {})))
-    EnvConfig.register_subclass("gymnasium_robotics_envstate")(_dc(type(
-        "GymRoboticsEnvStateConfig", (_EnvStateMixin, GymRoboticsEnvConfig), {})))
-
-
-def _lerobot_eval_with_env_state(argv: list[str]) -> int:
-    _register_env_state_configs()
-    from lerobot.scripts import lerobot_eval
-
-    sys.argv = ["lerobot-eval", *argv]
-    lerobot_eval.main()
-    return 0
-
-
 if __name__ == "__main__":
-    if len(sys.argv) > 1 and sys.argv[1] == ENV_STATE_FLAG:
-        sys.exit(_lerobot_eval_with_env_state(sys.argv[2:]))
     sys.exit(main(parse_args()))

@@ -31,7 +31,7 @@ from lerobot.configs import FeatureType, PolicyFeature, PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.utils import env_to_policy_features
 from lerobot.processor import PolicyProcessorPipeline
-from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from .tasks import OBS_TYPES, TASKS, TaskSpec, get_task, gym_id, list_tasks, register_gym_ids
 
@@ -61,6 +61,9 @@ class TaskEnvConfig(EnvConfig):
         render_size: side of the rendered video frames (state observations).
         video_episodes: episodes per sub-env whose video frames are rendered (state observations;
             ``lerobot-eval`` writes videos of its first 10 episodes, later ones get black frames for free).
+        state_as_env_state: also give the state as ``observation.environment_state`` (a copy), for
+            policies that need one besides ``observation.state``, e.g. LeRobot's ``diffusion`` on
+            state-only data (train it on a dataset with that feature added, see the README).
     """
 
     suite: ClassVar[str] = ""
@@ -73,6 +76,7 @@ class TaskEnvConfig(EnvConfig):
     render_mode: str | None = "rgb_array"
     render_size: int = 256
     video_episodes: int = 10
+    state_as_env_state: bool = False
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -98,7 +102,7 @@ class TaskEnvConfig(EnvConfig):
             logger.warning("--env.fps=%s differs from %s's control frequency %s Hz; the simulator runs at "
                            "%s Hz regardless", self.fps, spec.name, spec.fps, spec.fps)
         self.features = self._task_features(spec)
-        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE}
+        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE, "environment_state": OBS_ENV_STATE}
         self.features_map.update({f"pixels/{cam}": f"{OBS_IMAGES}.{cam}" for cam in spec.cameras})
 
     # ------------------------------------------------------------------ features
@@ -116,6 +120,8 @@ class TaskEnvConfig(EnvConfig):
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(spec.action_dim,)),
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(spec.state_dim,)),
         }
+        if self.state_as_env_state:
+            feats["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(spec.state_dim,))
         if self.obs_type == "pixels_agent_pos":
             for cam in spec.cameras:
                 feats[f"pixels/{cam}"] = PolicyFeature(
@@ -132,6 +138,7 @@ class TaskEnvConfig(EnvConfig):
             "max_episode_steps": self.episode_length,
             "render_size": self.render_size,
             "video_episodes": self.video_episodes,
+            "state_as_env_state": self.state_as_env_state,
         }
 
     # ------------------------------------------------------------------ envs

@@ -146,6 +146,7 @@ def make_lerobot_env(
     max_episode_steps: int | None = None,
     render_size: int = 256,
     video_episodes: int = 10,
+    state_as_env_state: bool = False,
 ) -> gym.Env:
     """A task env for ``lerobot-eval`` (the entry point of every ``lerobot_dmpo/<task>`` gymnasium id).
 
@@ -154,14 +155,30 @@ def make_lerobot_env(
     ``render()`` during the first ``video_episodes`` episodes of each sub-env (lerobot-eval writes videos of
     its first 10 episodes) and a black frame of the same size afterwards, so later episodes cost no
     rendering. With ``render_mode=None`` the frame is a 16x16 black placeholder. Image observations
-    (``pixels_agent_pos``) are used as the video as they are.
+    (``pixels_agent_pos``) are used as the video as they are. ``state_as_env_state`` adds
+    ``environment_state``, a copy of ``agent_pos`` (LeRobot maps it to ``observation.environment_state``).
     """
     spec = get_task(task)
     env = spec.make_env(obs_type=obs_type, image_size=image_size, render_mode=render_mode,
                         max_episode_steps=max_episode_steps, render_size=render_size)
+    if state_as_env_state:
+        env = StateAsEnvState(env)
     if obs_type == "state":
         env = VideoFrameObservation(env, render_size if render_mode else 16, video_episodes if render_mode else 0)
     return env
+
+
+class StateAsEnvState(gym.ObservationWrapper):
+    """Adds ``environment_state`` = a copy of ``agent_pos`` to the observation."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        spaces = dict(env.observation_space.spaces)
+        spaces["environment_state"] = spaces["agent_pos"]
+        self.observation_space = gym.spaces.Dict(spaces)
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        return {**observation, "environment_state": np.array(observation["agent_pos"], copy=True)}
 
 
 class VideoFrameObservation(gym.ObservationWrapper):

@@ -39,6 +39,9 @@ class MeanFlowLossConfig:
             ``uniform`` sort two draws (``t = max``, ``r = min``); ``uniform_interval`` draws the
             interval length ``h = t - r ~ U(0, 1)`` and then ``t ~ U(h, 1)``.
         logit_normal_mean / logit_normal_std: parameters of ``sigmoid(N(mean, std))``.
+        uniform_time_fraction: with ``logit_normal``, the fraction of the batch whose two raw times
+            are uniform instead (a mixture: logit-normal's mass near the data, uniform's coverage of
+            ``t`` near 1 and long intervals, which the one-step jump from ``t = 1`` needs).
         flow_ratio: fraction of the batch with ``r = t`` (plain flow-matching pairs). Policy
             papers use 0.5, the image MeanFlow paper 0.25.
         one_step_fraction: fraction of the batch trained on the one-step query itself,
@@ -54,6 +57,7 @@ class MeanFlowLossConfig:
     time_sampler: str = "logit_normal"
     logit_normal_mean: float = -0.4
     logit_normal_std: float = 1.0
+    uniform_time_fraction: float = 0.0
     flow_ratio: float = 0.5
     one_step_fraction: float = 0.0
     target_method: str = "jvp"
@@ -67,6 +71,13 @@ class MeanFlowLossConfig:
         if self.target_method not in TARGET_METHODS:
             raise ValueError(
                 f"target_method={self.target_method!r} is unknown; choose one of {TARGET_METHODS}"
+            )
+        if not 0.0 <= self.uniform_time_fraction <= 1.0:
+            raise ValueError(f"uniform_time_fraction must be in [0, 1], got {self.uniform_time_fraction}")
+        if self.uniform_time_fraction > 0 and self.time_sampler != "logit_normal":
+            raise ValueError(
+                f"uniform_time_fraction={self.uniform_time_fraction} mixes uniform into the logit_normal sampler; "
+                f"it has no effect with time_sampler={self.time_sampler!r} (set it to 0)"
             )
         if not 0.0 <= self.flow_ratio <= 1.0:
             raise ValueError(f"flow_ratio must be in [0, 1], got {self.flow_ratio}")
@@ -107,6 +118,10 @@ def sample_times(
     if cfg.time_sampler == "logit_normal":
         raw = torch.randn(shape, device=device, dtype=dtype, generator=generator)
         times = torch.sigmoid(raw * cfg.logit_normal_std + cfg.logit_normal_mean)
+        if cfg.uniform_time_fraction > 0:
+            uniform = torch.rand(shape, device=device, dtype=dtype, generator=generator)
+            pick = torch.rand(batch_size, 1, device=device, dtype=dtype, generator=generator) < cfg.uniform_time_fraction
+            times = torch.where(pick, uniform, times)
     else:
         times = torch.rand(shape, device=device, dtype=dtype, generator=generator)
     if cfg.time_sampler == "uniform_interval":

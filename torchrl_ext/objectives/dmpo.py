@@ -95,7 +95,7 @@ class DMPOLoss(ClipPPOLoss):
     Output keys: those of ClipPPOLoss plus ``approx_kl`` (CleanRL's ``mean((r - 1) - log r)``, a
     non-negative, low-variance estimate of ``KL(pi_old || pi)`` for target-KL early stopping;
     TorchRL's ``kl_approx`` is the plain ``mean(-log r)``), ``loss_bc``, ``bc_coeff``, ``bc_mse``
-    (unweighted, batch mean) and, when enabled, ``loss_dispersive``.
+    (unweighted, batch mean) and ``loss_dispersive`` (0 while ``dispersive_coeff`` is 0).
 
     Raises:
         ValueError: at forward, if the advantage contains NaN / inf values (masked-out rows excepted).
@@ -144,10 +144,23 @@ class DMPOLoss(ClipPPOLoss):
         self.dispersive_variant, self.dispersive_layer = variant, layer
         self.dispersive_tau = cfg.dispersive_tau if dispersive_tau is None else dispersive_tau
         self.dispersive_margin = cfg.dispersive_margin if dispersive_margin is None else dispersive_margin
-        self.use_dispersive = dispersive_coeff > 0
+        # Hooks are registered only inside `capture()`, so building them costs nothing while the
+        # (schedulable) coefficient is 0.
         self._capture = None
-        if self.use_dispersive and layer != "obs_embedding":
+        if layer != "obs_embedding":
             self._capture = FeatureCapture(select_blocks(actor_network.model.velocity.blocks, layer))
+
+    @property
+    def use_dispersive(self) -> bool:
+        """Whether the dispersive term is computed now (``dispersive_coeff > 0``; read at every call, so a
+        coefficient scheduled up from 0 switches it on)."""
+        return bool(self.dispersive_coeff > 0)
+
+    def _set_in_keys(self):
+        super()._set_in_keys()
+        actor: DMPOActor = self.actor_network
+        extra = [actor.noise_key] + ([actor.chain_key] if actor.num_steps > 1 else [])
+        self._in_keys = list(dict.fromkeys([*self._in_keys, *extra]))
 
     # -- schedule ----------------------------------------------------------------------------
     def step_schedule(self) -> float:
@@ -165,10 +178,7 @@ class DMPOLoss(ClipPPOLoss):
     @property
     def out_keys(self):
         if self._out_keys is None:
-            keys = list(super().out_keys) + ["approx_kl", "loss_bc", "bc_coeff", "bc_mse"]
-            if self.use_dispersive:
-                keys.append("loss_dispersive")
-            self._out_keys = keys
+            self._out_keys = list(super().out_keys) + ["approx_kl", "loss_bc", "bc_coeff", "bc_mse", "loss_dispersive"]
         return self._out_keys
 
     @out_keys.setter
@@ -233,8 +243,8 @@ class DMPOLoss(ClipPPOLoss):
         td_out.set("loss_bc", bc_loss)
         td_out.set("bc_coeff", self.bc_coeff.detach().clone())
         td_out.set("bc_mse", bc_mse)
-        if self.use_dispersive:
-            td_out.set("loss_dispersive", self.dispersive_coeff * disp)
+        # always present (0 while the coefficient is 0), so the output keys do not change with the schedule
+        td_out.set("loss_dispersive", self.dispersive_coeff * disp if disp is not None else bc_loss.detach() * 0)
         return td_out
 
     def _regularisers(self, tensordict: TensorDictBase):
