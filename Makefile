@@ -11,7 +11,7 @@ export WANDB_MODE ?= disabled
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-finetune clean
+.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-finetune bench-one-step bench-bc clean
 
 install: $(STAMP)
 
@@ -48,6 +48,15 @@ bench-tasks: $(STAMP)
 
 bench-finetune: $(STAMP)
 	$(VENV)/bin/python examples/benchmarks/finetune_evidence.py
+
+## One step vs four: the controlled problem (minutes), then lerobot-train/lerobot-eval on both tasks (hours).
+bench-one-step: $(STAMP)
+	$(VENV)/bin/python examples/benchmarks/one_step_gap.py --steps 1500
+
+BC_VARIANTS ?= logit_normal,mix_0.5,uniform
+bench-bc: $(STAMP)
+	$(VENV)/bin/python examples/benchmarks/bc_study.py --task PickCube-v1 --variants $(BC_VARIANTS) --train-seeds 0,1,2
+	$(VENV)/bin/python examples/benchmarks/bc_study.py --task FetchPickAndPlace-v4 --variants $(BC_VARIANTS) --train-seeds 0,1
 
 clean:
 	rm -rf $(VENV) outputs

@@ -83,3 +83,31 @@ def test_benchmark_quick_prints_both_tables(tmp_path):
     assert len(data["latency"]["rows"]) == len(lat) and len(data["train"]["rows"]) == 6
     for row in data["latency"]["rows"] + data["train"]["rows"]:
         assert row["median_ms"] > 0 and math.isfinite(row["median_ms"]) and len(row["times_ms"]) == row["n"]
+
+
+def test_one_step_gap_study_runs_and_reports_every_sampler_count(tmp_path):
+    script = SCRIPT.parent / "one_step_gap.py"
+    cmd = [sys.executable, str(script), "--steps", "5", "--seeds", "1", "--only", "uniform,uniform_interval",
+           "--out", str(tmp_path)]
+    proc = subprocess.run(cmd, env=TEST_ENV, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = json.loads((tmp_path / "results.json").read_text())
+    assert [r["variant"] for r in rows] == ["uniform", "uniform_interval"]
+    for r in rows:
+        assert all(math.isfinite(r[f"err_{k}"]) and r[f"err_{k}"] > 0 for k in (1, 2, 4))
+
+
+def test_bc_study_trains_evaluates_one_and_four_steps_on_held_out_seeds(tmp_path):
+    script = SCRIPT.parent / "bc_study.py"
+    cmd = [sys.executable, str(script), "--task", "FetchReach-v4", "--demos", "2", "--steps", "4", "--batch-size", "8",
+           "--eval-episodes", "2", "--variants", "logit_normal", "--out", str(tmp_path)]
+    proc = subprocess.run(cmd, env=TEST_ENV, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    (row,) = json.loads((tmp_path / "FetchReach-v4" / "results.json").read_text())
+    for k in (1, 4):
+        ev = row[f"{k}-step"]
+        assert ev["n_episodes"] == 2 and 0.0 <= ev["success_rate"] <= 1.0
+        assert ev["seeds"]["eval_seeds"] == [1_000_000, 1_000_001] and ev["seeds"]["recorded_seeds"] == [0, 1]
+    md = (tmp_path / "FetchReach-v4" / "results.md").read_text()
+    assert "Pooled over training seeds" in md and "| logit_normal | 4 | 1 | 2 |" in md
+    assert (tmp_path / "FetchReach-v4" / "one_vs_four_FetchReach-v4.png").is_file()

@@ -113,8 +113,7 @@ def run_variant(args, name: str, data: Path, out: Path, steps: int, train_seed: 
 
 
 def write(out: Path, args, results: list[dict]) -> None:
-    from lerobot_dmpo.reporting import plot_bars
-
+    results.sort(key=lambda r: (r["variant"], r["train_steps"], r.get("train_seed", 0)))
     (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
     n = args.eval_episodes
     lines = [
@@ -130,19 +129,61 @@ def write(out: Path, args, results: list[dict]) -> None:
         cell = [f"{e['success_rate']:.0%} [{e['ci95'][0]:.0%}, {e['ci95'][1]:.0%}]" for e in (one, four)]
         wall = f"{r['train_wall_s'] / 60:.1f} min" if r.get("train_wall_s") else "-"
         lines.append(f"| {r['variant']} | {' '.join(r['overrides']) or '(defaults)'} | {r['train_steps']} | "
-                     f"{r['train_seed']} | {wall} | {cell[0]} | {cell[1]} | "
+                     f"{r.get('train_seed', 0)} | {wall} | {cell[0]} | {cell[1]} | "
                      f"{100 * (four['success_rate'] - one['success_rate']):+.0f} |")
+    lines += ["", "Pooled over training seeds (all episodes of a variant and budget together):", "",
+              "| variant | train steps | seeds | episodes | 1 step | 4 steps | 4 - 1 (points) |",
+              "|---|---:|---:|---:|---|---|---:|"]
+    groups: dict[tuple[str, int], list[dict]] = {}
+    for r in results:
+        groups.setdefault((r["variant"], r["train_steps"]), []).append(r)
+    groups = dict(sorted(groups.items()))
+    for (name, steps), rs in groups.items():
+        cells, rates = [], []
+        for k in (1, 4):
+            succ = sum(r[f"{k}-step"]["successes"] for r in rs)
+            n_ep = sum(r[f"{k}-step"]["n_episodes"] for r in rs)
+            lo, hi = reporting.wilson_interval(succ, n_ep)
+            rates.append(succ / n_ep)
+            cells.append(f"{succ / n_ep:.1%} [{lo:.0%}, {hi:.0%}]")
+        lines.append(f"| {name} | {steps} | {len(rs)} | {n_ep} | {cells[0]} | {cells[1]} | "
+                     f"{100 * (rates[1] - rates[0]):+.1f} |")
     (out / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
-    labels, values, errors = [], [], []
-    for r in results:
-        for k in (1, 4):
-            e = r[f"{k}-step"]
-            labels.append(f"{r['variant']}\n{r['train_steps']} s{r['train_seed']} K={k}")
-            values.append(e["success_rate"])
-            errors.append(tuple(e["ci95"]))
-    plot_bars(out / f"one_vs_four_{args.task}.png", labels, values, ylabel="success rate", errors=errors,
-              title=f"{args.task}: 1 vs 4 MeanFlow steps, same checkpoint ({n} held-out episodes)", ylim=(0, 1.05))
+    plot_pooled(out / f"one_vs_four_{args.task}.png", groups, args.task)
+
+
+def plot_pooled(path: Path, groups: dict[tuple[str, int], list[dict]], task: str) -> None:
+    """Grouped bars: pooled 1-step and 4-step success per variant and budget, with Wilson intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = list(groups)
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.3 * len(keys)), 3.8), dpi=120)
+    for j, k in enumerate((1, 4)):
+        rates, err = [], [[], []]
+        for key in keys:
+            succ = sum(r[f"{k}-step"]["successes"] for r in groups[key])
+            n_ep = sum(r[f"{k}-step"]["n_episodes"] for r in groups[key])
+            lo, hi = reporting.wilson_interval(succ, n_ep)
+            rates.append(succ / n_ep)
+            err[0].append(succ / n_ep - lo)
+            err[1].append(hi - succ / n_ep)
+        xs = [i + (j - 0.5) * 0.38 for i in range(len(keys))]
+        ax.bar(xs, rates, width=0.38, yerr=err, capsize=3, label=f"{k} step{'s' if k > 1 else ''}")
+    ax.set_xticks(range(len(keys)))
+    ax.set_xticklabels([f"{name}\n{steps} steps, {len(groups[(name, steps)])} seed(s)" for name, steps in keys],
+                       fontsize=7)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate (held-out seeds)")
+    ax.set_title(f"{task}: 1 vs 4 MeanFlow steps of the same checkpoint (95% CI)", fontsize=10)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
 
 
 def main() -> None:
@@ -158,6 +199,8 @@ def main() -> None:
     p.add_argument("--train-seeds", default="0", help="comma-separated lerobot-train seeds")
     p.add_argument("--out", default="outputs/benchmarks/bc_study")
     p.add_argument("--list", action="store_true", help="print the variants and exit")
+    p.add_argument("--report-only", action="store_true",
+                   help="rewrite results.md and the plot from the results.json in --out, run nothing")
     args = p.parse_args()
     if args.list:
         for k, v in VARIANTS.items():
@@ -168,6 +211,9 @@ def main() -> None:
     if unknown:
         raise SystemExit(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
     out = Path(args.out).resolve() / args.task
+    if args.report_only:
+        write(out, args, json.loads((out / "results.json").read_text()))
+        return
     (out / "logs").mkdir(parents=True, exist_ok=True)
     data = out / "data"
     if not data.exists():
