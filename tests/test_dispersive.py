@@ -1,4 +1,4 @@
-"""Dispersive losses (DESIGN.md §3): closed forms, gradients, invariances, the self-pair pitfall."""
+"""Dispersive losses: closed forms, gradients, invariances, the self-pair pitfall."""
 
 import math
 

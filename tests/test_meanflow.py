@@ -1,4 +1,4 @@
-"""MeanFlow maths: the identity, its two targets, the loss and the samplers (DESIGN.md §2)."""
+"""MeanFlow maths: the identity, its two targets, the loss and the samplers."""
 
 import pytest
 import torch

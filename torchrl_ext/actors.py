@@ -1,4 +1,4 @@
-"""TorchRL actor and critic built from a ``dmpo`` LeRobot checkpoint (DESIGN.md §4).
+"""TorchRL actor and critic built from a ``dmpo`` LeRobot checkpoint.
 
 :class:`DMPOActor` is a TensorDict module around the checkpoint's :class:`DMPOModel` that
 

@@ -20,7 +20,7 @@ emits are unnormalised by the same LeRobot pipeline: the fine-tuned policy stays
 checkpoint. The base env is a small dedicated :class:`~torchrl.envs.EnvBase` rather than
 ``GymWrapper``: the task envs follow one fixed convention (``agent_pos`` / ``pixels`` dicts,
 ``info["is_success"]``, own time limit) and the wrapper maps it once, with no batch-size
-inference (DESIGN.md §6).
+inference.
 
 ``is_success`` after a macro step is the success flag of its last executed env step; task envs
 terminate on success, so an episode succeeded iff its final ``("next", "is_success")`` is true.

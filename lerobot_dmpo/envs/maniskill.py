@@ -157,7 +157,7 @@ class ManiSkillEnv(gym.Env):
         except RuntimeError as e:
             raise RuntimeError(
                 f"could not create ManiSkill env {task} on CPU ({e}). ManiSkill needs a Vulkan device even "
-                "for CPU simulation; on Debian 12 install Mesa >= 25 lavapipe (DESIGN.md section 6)."
+                "for CPU simulation; on Debian 12 install Mesa >= 25 lavapipe (see scripts/install_system_deps.sh)."
             ) from e
 
         obs_spaces: dict[str, gym.Space] = {

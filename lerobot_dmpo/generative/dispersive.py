@@ -1,6 +1,6 @@
 """Dispersive regularisation: batch-wise repulsion of intermediate representations.
 
-A "contrastive loss without positives" (DESIGN.md §3). Given features ``h`` of shape ``(B, ...)``
+A "contrastive loss without positives". Given features ``h`` of shape ``(B, ...)``
 (flattened to ``(B, D)``), every variant is minimised when the batch is spread out:
 
 =============== =================================================================

@@ -1,6 +1,6 @@
 """MeanFlow: learning the *average* velocity so one network evaluation maps noise to data.
 
-Conventions (the single source of truth for the whole package, see DESIGN.md §2):
+Conventions (the single source of truth for the whole package, also in the README, "Maths conventions"):
 
 * Path ``z_t = (1 - t) * a + t * e`` with ``e ~ N(0, I)``: ``t = 1`` is noise, ``t = 0`` is data,
   and the instantaneous velocity along it is ``v = dz/dt = e - a``.

@@ -3,7 +3,7 @@
 ``DMPOLoss`` *is* a :class:`~torchrl.objectives.ClipPPOLoss` (same ``_AcceptedKeys`` /
 ``set_keys``, value estimator, reductions, validity masks, ``clip_fraction``, ``kl_approx``,
 ``ESS``, ``explained_variance``, ...): the policy ratio comes from :meth:`DMPOActor.get_dist`
-evaluated on the stored noise / chain. It adds (DESIGN.md §4):
+evaluated on the stored noise / chain. It adds:
 
 * ``loss_bc = lambda_BC(n) * ||a_theta(obs, e=0) - a_ref(obs, e=0)||^2`` (summed over the chunk,
   reduced over the batch like the other ``loss_*`` terms, masks respected), where ``a_ref`` is a
