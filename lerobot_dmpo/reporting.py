@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from .envs.tasks import HELD_OUT_SEED_OFFSET, held_out_seed  # noqa: F401  (re-exported)
+from .envs.tasks import held_out_seed  # noqa: F401  (re-exported for the demo and the benchmarks)
 
 _TRAIN_LINE = re.compile(r"\bstep:(\d+[KMB]?)\s.*?\bloss:([0-9.eE+-]+)")
 _METRIC = re.compile(r"\b([a-z_]+):([0-9.eE+-]+)")
@@ -224,13 +224,14 @@ def run_logged(cmd: list[str], log: str | os.PathLike, *, threads: int, echo: bo
 
 
 def lerobot_eval(ckpt: str | os.PathLike, *, suite: str, task: str, n_episodes: int, seed: int,
-                 out: str | os.PathLike, log: str | os.PathLike, threads: int, echo: bool = False) -> dict:
-    """Run ``lerobot-eval`` on a checkpoint (CPU, one env) and return :func:`read_eval_info` plus
-    ``seconds``."""
+                 out: str | os.PathLike, log: str | os.PathLike, threads: int, echo: bool = False,
+                 extra_args: list[str] = ()) -> dict:
+    """Run ``lerobot-eval`` on a checkpoint (CPU, one env; ``extra_args`` e.g.
+    ``--policy.num_inference_steps=4``) and return :func:`read_eval_info` plus ``seconds``."""
     seconds = run_logged([
         "lerobot-eval", f"--policy.path={ckpt}", f"--env.type={suite}", f"--env.task={task}",
         f"--eval.n_episodes={n_episodes}", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}",
-        f"--seed={seed}",
+        f"--seed={seed}", *extra_args,
     ], log, threads=threads, echo=echo)
     info = read_eval_info(Path(out))
     info["seconds"] = seconds

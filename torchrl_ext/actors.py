@@ -468,7 +468,6 @@ class DMPOActor(TensorDictModuleBase):
             )
 
 
-# ----------------------------------------------------------------------------- critic
 class SampledNoisePolicy(TensorDictModuleBase):
     """The actor's policy as ``lerobot-eval`` runs the saved checkpoint (``e ~ N(0, I)`` from ``generator``,
     no exploration noise), as a TensorDict module for ``env.rollout``; see
@@ -484,6 +483,7 @@ class SampledNoisePolicy(TensorDictModuleBase):
         return self.__dict__["_actor"].sampled_noise_action(tensordict, generator=self.generator)
 
 
+# ----------------------------------------------------------------------------- critic
 class DMPOValueNetwork(nn.Module):
     """State-value network ``V(obs)`` on the same (normalised) observation keys as the actor.
 

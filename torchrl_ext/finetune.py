@@ -395,8 +395,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
                         actor_loss = out["loss_objective"] + out["loss_bc"]
                         if "loss_entropy" in out.keys():
                             actor_loss = actor_loss + out["loss_entropy"]
-                        if "loss_dispersive" in out.keys():
-                            actor_loss = actor_loss + out["loss_dispersive"]
+                        actor_loss = actor_loss + out["loss_dispersive"]  # 0 while its coefficient is 0
                         actor_opt.zero_grad(set_to_none=True)
                         critic_opt.zero_grad(set_to_none=True)
                         (critic_loss + actor_loss if train_actor else critic_loss).backward()

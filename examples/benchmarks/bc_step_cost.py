@@ -19,6 +19,8 @@ import subprocess
 import tempfile
 from pathlib import Path
 
+from packaging.version import Version
+
 from lerobot_dmpo import reporting
 
 
@@ -31,7 +33,7 @@ def measure(venv: Path, dataset: Path, steps: int, batch: int, log_freq: int) ->
         version = subprocess.run([str(venv / "bin" / "python"), "-c", "import lerobot; print(lerobot.__version__)"],
                                  capture_output=True, text=True, check=True).stdout.strip()
         # the logging switch changed between versions: turn off whichever exists
-        cmd.append("--trackio.enable=false" if version >= "0.7" else "--wandb.enable=false")
+        cmd.append("--trackio.enable=false" if Version(version) >= Version("0.7") else "--wandb.enable=false")
         proc = subprocess.run(cmd, env=reporting.cli_env(1), capture_output=True, text=True)
         if proc.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")

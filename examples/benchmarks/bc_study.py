@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -54,8 +55,6 @@ def train(args, name: str, data: Path, out: Path, steps: int, train_seed: int) -
     log = out / "logs" / f"train_{_tag(name, steps, train_seed)}.log"
     if not ckpt.exists():
         if run_dir.exists():
-            import shutil
-
             shutil.rmtree(run_dir)
         reporting.run_logged([
             "lerobot-train", "--policy.type=dmpo", "--policy.device=cpu", "--policy.push_to_hub=false",
@@ -81,22 +80,17 @@ def _train_seconds(text: str) -> float | None:
 
 
 def evaluate(args, data: Path, ckpt: str, out_dir: Path, steps: int) -> dict:
-    if not (out_dir / "eval_info.json").exists():
-        reporting.run_logged([
-            "lerobot-eval", f"--policy.path={ckpt}", f"--env.type={reporting_suite(args.task)}",
-            f"--env.task={args.task}", f"--eval.n_episodes={args.eval_episodes}", "--eval.batch_size=1",
-            "--policy.device=cpu", f"--policy.num_inference_steps={steps}", f"--output_dir={out_dir}",
-            f"--seed={reporting.held_out_seed(args.seed)}",
-        ], out_dir.parent / "logs" / f"eval_{out_dir.name}.log", threads=1)
-    info = reporting.read_eval_info(out_dir)
-    info["seeds"] = reporting.check_held_out(data, out_dir)
-    return info
-
-
-def reporting_suite(task: str) -> str:
     from lerobot_dmpo.envs import get_task
 
-    return get_task(task).suite
+    if (out_dir / "eval_info.json").exists():
+        info = reporting.read_eval_info(out_dir)
+    else:
+        info = reporting.lerobot_eval(ckpt, suite=get_task(args.task).suite, task=args.task,
+                                      n_episodes=args.eval_episodes, seed=reporting.held_out_seed(args.seed),
+                                      out=out_dir, log=out_dir.parent / "logs" / f"eval_{out_dir.name}.log",
+                                      threads=1, extra_args=[f"--policy.num_inference_steps={steps}"])
+    info["seeds"] = reporting.check_held_out(data, out_dir)
+    return info
 
 
 def run_variant(args, name: str, data: Path, out: Path, steps: int, train_seed: int) -> dict:

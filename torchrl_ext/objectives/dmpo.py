@@ -244,14 +244,15 @@ class DMPOLoss(ClipPPOLoss):
         td_out.set("bc_coeff", self.bc_coeff.detach().clone())
         td_out.set("bc_mse", bc_mse)
         # always present (0 while the coefficient is 0), so the output keys do not change with the schedule
-        td_out.set("loss_dispersive", self.dispersive_coeff * disp if disp is not None else bc_loss.detach() * 0)
+        td_out.set("loss_dispersive", self.dispersive_coeff * disp if disp is not None else torch.zeros_like(bc_loss))
         return td_out
 
     def _regularisers(self, tensordict: TensorDictBase):
         actor: DMPOActor = self.actor_network
         batch = tensordict.batch_size
         need_bc = bool(self.bc_coeff > 0)
-        if not need_bc and not self.use_dispersive:
+        use_disp = self.use_dispersive
+        if not need_bc and not use_disp:
             zero = torch.zeros(batch, device=self.bc_coeff.device)
             return self._reduce_loss(zero, tensordict), zero.mean(), None
         ctx = (
@@ -259,11 +260,12 @@ class DMPOLoss(ClipPPOLoss):
             if self.functional
             else contextlib.nullcontext()
         )
-        capture = self._capture.capture() if self._capture is not None else contextlib.nullcontext([])
+        hooked = use_disp and self._capture is not None  # no feature capture for the BC term alone
+        capture = self._capture.capture() if hooked else contextlib.nullcontext([])
         with ctx, capture as feats:
             a_theta, cond = actor.deterministic_chunk(tensordict)
         disp = None
-        if self.use_dispersive:
+        if use_disp:
             targets = [cond] if self._capture is None else list(feats)
             mask = self._valid_mask(tensordict)
             if mask is not None:
