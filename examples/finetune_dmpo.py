@@ -1,8 +1,9 @@
 """PPO fine-tuning of a DMPO (one-step MeanFlow) LeRobot checkpoint with TorchRL, in one file.
 
-CleanRL-style: every step of the algorithm is written out below. The console script
-``dmpo-finetune`` (torchrl_ext/finetune.py) is the same loop plus resuming, periodic checkpoints
-and metric files.
+CleanRL-style: every step of the algorithm is written out below; the PPO epochs themselves are
+``torchrl_ext.ppo.ppo_update``, the same function the console script ``dmpo-finetune``
+(torchrl_ext/finetune.py) runs (which adds the other algorithms, resuming, periodic checkpoints and
+metric files).
 
     python examples/finetune_dmpo.py --checkpoint=outputs/bc/checkpoints/last/pretrained_model \\
         --task=FetchReach-v4 --total_env_steps=50000
@@ -29,10 +30,13 @@ from torchrl.objectives.value import GAE
 from tqdm import tqdm
 
 import lerobot_dmpo  # noqa: F401  (registers the dmpo policy type)
-from torchrl_ext.actors import DMPOActor, make_dmpo_critic
+from lerobot_dmpo.envs.tasks import held_out_seed
+from torchrl_ext.actors import DMPOActor
+from torchrl_ext.checkpoint import save_lerobot_checkpoint
+from torchrl_ext.critics import make_dmpo_critic
 from torchrl_ext.envs import executed_env_steps, make_dmpo_env
-from torchrl_ext.finetune import evaluate, save_lerobot_checkpoint
 from torchrl_ext.objectives.dmpo import BCSchedule, DMPOLoss
+from torchrl_ext.ppo import PPOUpdateConfig, episode_stats, evaluate, ppo_update
 from torchrl_ext.testing import tiny_dmpo_policy
 
 
@@ -97,56 +101,34 @@ def main(args: Args) -> None:
                           total_frames=args.total_env_steps // actor.n_action_steps)
     buffer = ReplayBuffer(storage=LazyTensorStorage(decisions), sampler=SamplerWithoutReplacement(),
                           batch_size=args.minibatch_size)
+    update_cfg = PPOUpdateConfig(num_epochs=args.num_epochs, minibatch_size=args.minibatch_size,
+                                 target_kl=args.target_kl, max_grad_norm=args.max_grad_norm)
 
-    print("before fine-tuning:", evaluate(actor, eval_env, args.eval_episodes, seed=10_000))
+    eval_seed = held_out_seed(args.seed)  # disjoint from the demonstrations' and the training envs' seeds
+    print("before fine-tuning:", evaluate(actor, eval_env, args.eval_episodes, seed=eval_seed))
     bar = tqdm(total=args.total_env_steps, unit="step")
     t0 = time.perf_counter()
     for it, data in enumerate(collector, start=1):
         data["next", "reward"] = data["next", "reward"] * args.reward_scale
         with torch.no_grad():
             gae(data)  # writes "advantage" and "value_target"
-        buffer.empty()
-        buffer.extend(data.reshape(-1))
         train_actor = it > args.critic_warmup_iters  # critic warm-up
-        for _epoch in range(args.num_epochs):
-            kl = 0.0
-            for _ in range(decisions // args.minibatch_size):
-                out = loss_fn(buffer.sample())
-                kl = float(out["approx_kl"])
-                if train_actor and kl > 1.5 * args.target_kl:  # target-KL early stopping
-                    break
-                actor_loss = out["loss_objective"] + out["loss_entropy"] + out["loss_bc"]
-                total = out["loss_critic"] + (actor_loss if train_actor else 0.0)
-                actor_opt.zero_grad()
-                critic_opt.zero_grad()
-                total.backward()
-                torch.nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
-                torch.nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
-                critic_opt.step()
-                if train_actor:
-                    actor_opt.step()
-            if train_actor and kl > 1.5 * args.target_kl:
-                break
+        # PPO epochs over minibatches, target-KL early stopping, per-network grad clipping
+        stats = ppo_update(loss_fn, data, buffer, actor_opt, critic_opt, update_cfg, train_actor=train_actor)
         if train_actor:
             loss_fn.step_schedule()  # lambda_BC(n)
 
-        done = data["next", "done"].squeeze(-1)
-        log = {
-            "kl": kl, "clip_frac": float(out["clip_fraction"]),
-            "expl_var": float(out["explained_variance"].mean()), "v_loss": float(out["loss_critic"]),
-            "fps": executed_env_steps(data) / (time.perf_counter() - t0 + 1e-9),
-        }
-        if done.any():
-            log["return"] = float(data["next", "episode_reward"].squeeze(-1)[done].mean())
-            log["success"] = float(data["next", "is_success"].squeeze(-1)[done].float().mean())
+        log = {k: stats[k] for k in ("approx_kl", "clip_fraction", "explained_variance", "loss_critic") if k in stats}
+        log["fps"] = executed_env_steps(data) / (time.perf_counter() - t0 + 1e-9)
+        log.update(episode_stats(data))  # return / success of the episodes that ended
         if it % args.eval_every == 0:
-            log.update(evaluate(actor, eval_env, args.eval_episodes, seed=10_000))
+            log.update(evaluate(actor, eval_env, args.eval_episodes, seed=eval_seed))
         t0 = time.perf_counter()
         bar.update(executed_env_steps(data))
         bar.set_postfix({k: f"{v:.3g}" for k, v in log.items()})
     bar.close()
     collector.shutdown()
-    print("after fine-tuning:", evaluate(actor, eval_env, args.eval_episodes, seed=10_000))
+    print("after fine-tuning:", evaluate(actor, eval_env, args.eval_episodes, seed=eval_seed))
 
     # 4. Save as a LeRobot checkpoint (EMA synced from the trained weights, processors included).
     path = save_lerobot_checkpoint(actor, Path(args.output_dir) / "pretrained_model")

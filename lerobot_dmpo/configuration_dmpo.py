@@ -7,11 +7,12 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
+from .generative.diffusion import BETA_SCHEDULES, DIFFUSION_SAMPLERS, DiffusionSchedule
 from .generative.dispersive import DISPERSIVE_VARIANTS
 from .generative.meanflow import TARGET_METHODS, TIME_SAMPLERS, MeanFlowLossConfig
 
 DISPERSIVE_LAYERS = ("obs_embedding", "early", "mid", "late", "all")
-GENERATORS = ("meanflow", "flow_matching")
+GENERATORS = ("meanflow", "flow_matching", "diffusion")
 
 
 def _check_choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
@@ -39,8 +40,14 @@ class DMPOConfig(PreTrainedConfig):
             must satisfy ``n_action_steps <= horizon - n_obs_steps + 1``.
         normalization_mapping: normalisation per feature type. Actions are min-max normalised to
             ``[-1, 1]`` so the sampler's clamp is the true action range.
-        generator: ``"meanflow"`` (DMPO: average velocity, one step) or ``"flow_matching"``
-            (the same network trained on ``r = t`` only and sampled with Euler steps; a baseline).
+        generator: ``"meanflow"`` (DMPO: average velocity, one step), ``"flow_matching"`` (the same
+            network trained on ``r = t`` only and sampled with Euler steps) or ``"diffusion"``
+            (the same network as a DDPM noise predictor, Diffusion Policy's generator; sample it with
+            ``num_inference_steps`` = 10 DDIM or 100 DDPM steps). Same encoders, clamp and
+            normalisation for all three.
+        diffusion_train_steps / diffusion_beta_schedule: the DDPM forward process (``T`` steps;
+            ``squaredcos_cap_v2`` cosine or ``linear`` betas).
+        diffusion_sampler / ddim_eta: ``"ddim"`` (``eta = 0``: deterministic) or ``"ddpm"``.
         hidden_dim / num_blocks: width and number of residual blocks of the velocity MLP.
         time_embed_dim: size of the sinusoidal embeddings of ``t`` and ``h = t - r``.
         state_embed_dim: output size of the state / environment-state encoder MLP.
@@ -57,6 +64,8 @@ class DMPOConfig(PreTrainedConfig):
         fd_eps: step of the finite-difference target.
         adaptive_loss_p / adaptive_loss_c: adaptive loss weight ``1 / (err + c) ** p`` (p=0: MSE).
         num_inference_steps: sampling steps at inference (1 = one network evaluation per chunk).
+        frozen_chain_steps: the first steps of the chain that run the frozen pre-trained network
+            (``frozen_model``); set by DPPO fine-tuning of the last steps only, 0 otherwise.
         clip_sample_range: actions are clamped to ``[-range, range]`` in normalised units.
         dispersive_variant: ``"none"`` or one of ``infonce_l2``, ``infonce_cosine``, ``hinge``,
             ``covariance``.
@@ -87,6 +96,10 @@ class DMPOConfig(PreTrainedConfig):
 
     # Generator and velocity network
     generator: str = "meanflow"
+    diffusion_train_steps: int = 100
+    diffusion_beta_schedule: str = "squaredcos_cap_v2"
+    diffusion_sampler: str = "ddim"
+    ddim_eta: float = 0.0
     hidden_dim: int = 256
     num_blocks: int = 3
     time_embed_dim: int = 64
@@ -115,6 +128,7 @@ class DMPOConfig(PreTrainedConfig):
 
     # Inference
     num_inference_steps: int = 1
+    frozen_chain_steps: int = 0
     clip_sample_range: float = 1.0
 
     # Dispersive regularisation
@@ -145,13 +159,15 @@ class DMPOConfig(PreTrainedConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         _check_choice("generator", self.generator, GENERATORS)
+        _check_choice("diffusion_beta_schedule", self.diffusion_beta_schedule, BETA_SCHEDULES)
+        _check_choice("diffusion_sampler", self.diffusion_sampler, DIFFUSION_SAMPLERS)
         _check_choice("time_sampler", self.time_sampler, TIME_SAMPLERS)
         _check_choice("target_method", self.target_method, TARGET_METHODS)
         _check_choice("dispersive_variant", self.dispersive_variant, ("none", *DISPERSIVE_VARIANTS))
         _check_choice("dispersive_layer", self.dispersive_layer, DISPERSIVE_LAYERS)
         for name in ("n_obs_steps", "horizon", "n_action_steps", "hidden_dim", "num_blocks", "time_embed_dim",
                      "state_embed_dim", "vit_patch_size", "vit_width", "vit_depth", "vit_heads",
-                     "image_embed_dim", "num_inference_steps"):
+                     "image_embed_dim", "num_inference_steps", "diffusion_train_steps"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"`{name}` must be a positive integer, got {value!r}")
@@ -162,7 +178,14 @@ class DMPOConfig(PreTrainedConfig):
             )
         if self.vit_width % self.vit_heads:
             raise ValueError(f"`vit_width`={self.vit_width} must be divisible by `vit_heads`={self.vit_heads}")
-        for name in ("dispersive_weight", "random_shift_pad", "dropout"):
+        if not isinstance(self.frozen_chain_steps, int) or not 0 <= self.frozen_chain_steps < self.num_inference_steps:
+            raise ValueError(
+                f"`frozen_chain_steps`={self.frozen_chain_steps!r} must be an integer in [0, num_inference_steps="
+                f"{self.num_inference_steps})"
+            )
+        if self.generator == "diffusion":
+            self.diffusion_schedule().timesteps(self.num_inference_steps)  # 1 <= K <= T, else a clear error
+        for name in ("dispersive_weight", "random_shift_pad", "dropout", "ddim_eta"):
             _check_positive(name, getattr(self, name), strict=False)
         for name in ("dispersive_tau", "dispersive_margin", "clip_sample_range", "optimizer_lr"):
             _check_positive(name, getattr(self, name))
@@ -177,6 +200,16 @@ class DMPOConfig(PreTrainedConfig):
             self.drop_n_last_frames = self.horizon - self.n_action_steps - self.n_obs_steps + 1
         # Validates the MeanFlow fields (range checks live with the maths).
         self.meanflow_loss_config()
+
+    def diffusion_schedule(self) -> DiffusionSchedule:
+        return DiffusionSchedule(self.diffusion_train_steps, self.diffusion_beta_schedule)
+
+    @property
+    def chain_kind(self) -> str:
+        """The sampling chain of this generator (see :mod:`lerobot_dmpo.generative.chain`)."""
+        if self.generator == "diffusion":
+            return self.diffusion_sampler
+        return "euler" if self.generator == "flow_matching" else "meanflow"
 
     def meanflow_loss_config(self) -> MeanFlowLossConfig:
         return MeanFlowLossConfig(

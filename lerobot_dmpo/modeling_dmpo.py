@@ -14,9 +14,11 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 
 from .configuration_dmpo import DMPOConfig
+from .generative.chain import Chain, make_chain
+from .generative.diffusion import ddpm_loss
 from .generative.dispersive import FeatureCapture, dispersive_loss
-from .generative.flow import euler_sample, euler_step, flow_matching_loss
-from .generative.meanflow import meanflow_loss, meanflow_sample, meanflow_step
+from .generative.flow import flow_matching_loss
+from .generative.meanflow import meanflow_loss
 from .nn.encoders import ObservationEncoder
 from .nn.velocity import ExplorationStd, ResidualMLPVelocity, select_blocks
 
@@ -82,29 +84,32 @@ class DMPOModel(nn.Module):
         """Average velocity over ``[r, t]``: ``(B, horizon, action_dim)``."""
         return self.velocity(z, t, r, cond)
 
-    def step_mean(self, z: Tensor, t: float | Tensor, r: float | Tensor, cond: Tensor) -> Tensor:
-        """One sampler jump from time ``t`` to ``r <= t`` (MeanFlow: average velocity over
-        ``[r, t]``; flow matching: an Euler step). The mean of each PPO exploration step."""
-        def u_fn(z_, t_, r_):
-            return self.u(z_, t_, r_, cond)
-        step = euler_step if self.config.generator == "flow_matching" else meanflow_step
-        return step(u_fn, z, t, r)
+    def chain(self, num_steps: int | None = None) -> Chain:
+        """The sampling chain of the current config with ``num_steps`` (default: ``num_inference_steps``)
+        network evaluations: MeanFlow jumps, Euler steps, DDIM or DDPM."""
+        cfg = self.config
+        schedule = cfg.diffusion_schedule() if cfg.generator == "diffusion" else None
+        return make_chain(cfg.chain_kind, num_steps or cfg.num_inference_steps, schedule=schedule,
+                          eta=cfg.ddim_eta, clip=cfg.clip_sample_range)
 
-    def sample(self, cond: Tensor, noise: Tensor, num_steps: int | None = None) -> Tensor:
-        """Normalised action chunk from noise ``(B, horizon, action_dim)`` in ``num_steps`` evaluations."""
-        steps = num_steps or self.config.num_inference_steps
-        clip = self.config.clip_sample_range
+    def u_fn(self, cond: Tensor):
+        """The network with the observation embedding closed over: ``u_fn(z, t, r)``."""
         def u_fn(z, t, r):
             return self.u(z, t, r, cond)
-        if self.config.generator == "flow_matching":
-            return euler_sample(u_fn, noise, steps, clip=clip)
-        return meanflow_sample(u_fn, noise, steps, clip=clip)
+        return u_fn
 
-    def generate_actions(self, obs: dict[str, Tensor], noise: Tensor | None = None, num_steps: int | None = None) -> Tensor:
+    def generate_actions(self, obs: dict[str, Tensor], noise: Tensor | None = None, num_steps: int | None = None,
+                         *, generator: torch.Generator | None = None, frozen: "DMPOModel | None" = None,
+                         frozen_steps: int = 0) -> Tensor:
+        """Normalised action chunk ``(B, horizon, action_dim)`` from noise in ``num_steps`` evaluations
+        (DDPM draws its per-step noise from ``generator``); the first ``frozen_steps`` steps run
+        ``frozen`` (a DPPO-fine-tuned policy's pre-trained network)."""
         cond = self.encode(obs)
         if noise is None:
             noise = torch.randn(cond.shape[0], self.config.horizon, self.action_dim, device=cond.device, dtype=cond.dtype)
-        return self.sample(cond, noise, num_steps)
+        head = frozen.u_fn(frozen.encode(obs)) if frozen_steps else None
+        return self.chain(num_steps).sample(self.u_fn(cond), noise, generator=generator, head_u_fn=head,
+                                            head_steps=frozen_steps)
 
     def compute_loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         """Per-sample BC loss ``(B,)`` = generator loss + lambda * dispersive loss, and diagnostics."""
@@ -120,15 +125,19 @@ class DMPOModel(nn.Module):
                 u = self.u(z, t, r, cond)
             return u, list(feats)
 
-        if cfg.generator == "flow_matching":
+        if cfg.generator in ("flow_matching", "diffusion"):
             feats: list[Tensor] = []
 
-            def u_fm(z, t, r):
+            def u_once(z, t, r):
                 u, f = u_fn(z, t, r)
                 feats.extend(f)
                 return u
-            gen_loss = flow_matching_loss(u_fm, actions, self.loss_cfg)
-            info = {"fm_loss": gen_loss.detach().mean()}
+            if cfg.generator == "diffusion":
+                gen_loss = ddpm_loss(u_once, actions, cfg.diffusion_schedule())
+                info = {"ddpm_loss": gen_loss.detach().mean()}
+            else:
+                gen_loss = flow_matching_loss(u_once, actions, self.loss_cfg)
+                info = {"fm_loss": gen_loss.detach().mean()}
         else:
             out = meanflow_loss(u_fn, actions, self.loss_cfg, has_aux=True)
             gen_loss, feats = out.loss, out.aux
@@ -170,6 +179,9 @@ class DMPOPolicy(PreTrainedPolicy):
             # changes how the policy acts (deepcopy would have given the EMA copy its own).
             self.ema_model.config = config
         self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
+        self.frozen_model: DMPOModel | None = None
+        if config.frozen_chain_steps:
+            self.frozen_model = self._frozen_copy()
         self._queues: dict[str, deque] = {}
         self.reset()
 
@@ -189,6 +201,22 @@ class DMPOPolicy(PreTrainedPolicy):
             ) from e
         except RuntimeError as e:
             raise ValueError(f"the weights in {model_file} do not fit its dmpo config: {e}") from e
+
+    def _frozen_copy(self) -> DMPOModel:
+        frozen = copy.deepcopy(self.model).requires_grad_(False).eval()
+        frozen.config = self.config
+        return frozen
+
+    def freeze_chain_head(self, steps: int) -> DMPOModel:
+        """Make the first ``steps`` sampler steps run a frozen copy of the current network (DPPO
+        fine-tunes only the last steps); kept when it exists (it is then the pre-trained network).
+        Sets ``config.frozen_chain_steps``; the copy is saved with the checkpoint."""
+        if steps < 1:
+            raise ValueError(f"steps must be >= 1, got {steps}")
+        if self.frozen_model is None:
+            self.frozen_model = self._frozen_copy()
+        self.config.frozen_chain_steps = int(steps)
+        return self.frozen_model
 
     def get_optim_params(self):
         return self.model.parameters()
@@ -247,7 +275,8 @@ class DMPOPolicy(PreTrainedPolicy):
             obs = {k: torch.stack(list(self._queues[k]), dim=1) for k in self.model.input_keys}
         else:
             obs = self.prepare_observation(batch)
-        return self.inference_model.generate_actions(obs, noise=noise)
+        steps = self.config.frozen_chain_steps
+        return self.inference_model.generate_actions(obs, noise=noise, frozen=self.frozen_model, frozen_steps=steps)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:

@@ -129,7 +129,8 @@ def test_ema_copy_acts_with_the_live_config():
     policy.config.num_inference_steps = 4
     four = policy.predict_action_chunk(obs, noise=noise)
     cond = policy.ema_model.encode(policy.prepare_observation(obs))
-    torch.testing.assert_close(four, policy.ema_model.sample(cond, noise, num_steps=4), rtol=0, atol=0)
+    four_direct = policy.ema_model.chain(4).sample(policy.ema_model.u_fn(cond), noise)
+    torch.testing.assert_close(four, four_direct, rtol=0, atol=0)
     assert (four - one).abs().max() > 1e-3
     policy.config.clip_sample_range = 0.05
     assert policy.predict_action_chunk(obs, noise=noise).abs().max() <= 0.05 + 1e-7

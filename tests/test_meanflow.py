@@ -3,13 +3,13 @@
 import pytest
 import torch
 
-from lerobot_dmpo.generative.flow import euler_sample, flow_matching_loss
+from lerobot_dmpo.generative.chain import make_chain
+from lerobot_dmpo.generative.flow import flow_matching_loss
 from lerobot_dmpo.generative.meanflow import (
     MeanFlowLossConfig,
     adaptive_weighted_loss,
     interpolate,
     meanflow_loss,
-    meanflow_sample,
     meanflow_target,
     sample_times,
 )
@@ -91,8 +91,8 @@ def test_constant_velocity_field_target_is_v_and_one_step_is_exact():
     for method in ("jvp", "finite_difference"):
         _, tgt, _ = meanflow_target(u_const, interpolate(a, e, t), t, r, v, method=method)
         torch.testing.assert_close(tgt, v)
-    torch.testing.assert_close(meanflow_sample(u_const, e, 1, clip=None), a)
-    torch.testing.assert_close(meanflow_sample(u_const, e, 5, clip=None), a)
+    torch.testing.assert_close(make_chain("meanflow", 1, clip=None).sample(u_const, e), a)
+    torch.testing.assert_close(make_chain("meanflow", 5, clip=None).sample(u_const, e), a)
 
 
 def test_r_equals_t_reduces_to_flow_matching():
@@ -117,13 +117,13 @@ def test_k_step_with_k_one_equals_one_step_and_euler_k1():
         return net(z_, t_, r_, cond)
 
     one = e - u_fn(e, torch.ones(8), torch.zeros(8))
-    torch.testing.assert_close(meanflow_sample(u_fn, e, 1, clip=None), one, rtol=0, atol=0)
+    torch.testing.assert_close(make_chain("meanflow", 1, clip=None).sample(u_fn, e), one, rtol=0, atol=0)
     # K-step uses the jump sizes t_k - t_{k+1} and clamps to the action range
-    out = meanflow_sample(u_fn, e, 3, clip=1.0)
+    out = make_chain("meanflow", 3, clip=1.0).sample(u_fn, e)
     assert out.abs().max() <= 1.0
-    assert not torch.allclose(meanflow_sample(u_fn, e, 3, clip=None), one)
+    assert not torch.allclose(make_chain("meanflow", 3, clip=None).sample(u_fn, e), one)
     # flow matching with one Euler step uses u(e, 1, 1) (h = 0), not the average velocity
-    torch.testing.assert_close(euler_sample(u_fn, e, 1, clip=None), e - u_fn(e, torch.ones(8), torch.ones(8)))
+    torch.testing.assert_close(make_chain("euler", 1, clip=None).sample(u_fn, e), e - u_fn(e, torch.ones(8), torch.ones(8)))
 
 
 def test_target_is_stop_gradient():

@@ -10,7 +10,8 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from lerobot_dmpo.generative.meanflow import time_grid
-from torchrl_ext.actors import DMPOActor, MeanFlowChainDistribution, make_dmpo_critic
+from torchrl_ext.actors import ChainDistribution, DMPOActor
+from torchrl_ext.critics import make_dmpo_critic
 from torchrl_ext.testing import tiny_dmpo_policy
 
 torch.set_num_threads(1)
@@ -84,7 +85,7 @@ def test_chain_log_prob_is_sum_over_jumps(bundle):
                 mu, sigma = mu[:, 0:2], sigma[:, 0:2]
             total += torch.distributions.Normal(mu, sigma).log_prob(nxt).sum((-2, -1))
     torch.testing.assert_close(td["action_log_prob"], total, rtol=1e-5, atol=1e-5)
-    assert isinstance(actor.get_dist(td), MeanFlowChainDistribution)
+    assert isinstance(actor.get_dist(td), ChainDistribution)
 
 
 def test_entropy_matches_monte_carlo_one_step(bundle):

@@ -10,7 +10,9 @@ import torch
 from tensordict import TensorDict
 from torchrl.modules import MLP, ValueOperator
 
-from torchrl_ext.actors import DMPOActor, load_dmpo_checkpoint, make_dmpo_critic
+from torchrl_ext.actors import DMPOActor
+from torchrl_ext.checkpoint import load_dmpo_checkpoint
+from torchrl_ext.critics import make_dmpo_critic
 from torchrl_ext.objectives.dmpo import BCSchedule, DMPOLoss
 from torchrl_ext.testing import tiny_dmpo_policy
 

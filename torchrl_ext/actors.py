@@ -1,53 +1,45 @@
-"""TorchRL actor and critic built from a ``dmpo`` LeRobot checkpoint.
+"""TorchRL actors built from a ``dmpo`` LeRobot checkpoint: DMPO, DPPO and FPO.
 
-:class:`DMPOActor` is a TensorDict module around the checkpoint's :class:`DMPOModel` that
+All three are TensorDict modules around the checkpoint's :class:`~lerobot_dmpo.modeling_dmpo.DMPOModel`
+that read the **normalised** LeRobot observation keys (``observation.state``,
+``observation.environment_state``, ``observation.images.<cam>``; the env transform of
+:mod:`torchrl_ext.envs` applies the checkpoint's preprocessor) and write ``"action"``: the executed
+rows ``n_obs_steps - 1 ...`` of the chunk ``(*B, n_action_steps, A)``, normalised, unclamped (the env
+transform clamps before unnormalising), exactly the rows ``DMPOPolicy.select_action`` executes.
 
-* reads the **normalised** LeRobot observation keys (``observation.state``,
-  ``observation.environment_state``, ``observation.images.<cam>``; the env transform of
-  :mod:`torchrl_ext.envs` applies the checkpoint's preprocessor),
-* samples the action chunk with the MeanFlow sampler plus a learned, bounded Gaussian exploration
-  noise, and writes
+**Chain actors** (:class:`DMPOActor`, :class:`DPPOActor`) walk the checkpoint's sampling chain
+(:mod:`lerobot_dmpo.generative.chain`: MeanFlow jumps, Euler, DDIM or DDPM; ``K`` steps on the
+chain's times) and make every transition Gaussian around the chain's mean,
+``z_{k+1} ~ N(mean_k(z_k), sigma_k^2)``:
 
-  ========================== ===============================================================
-  ``"action"``               the executed actions ``(*B, n_action_steps, A)``, normalised units,
-                             *unclamped* (the env transform clamps to the action range before
-                             unnormalising); rows ``n_obs_steps - 1 ...`` of the chunk, exactly
-                             the rows ``DMPOPolicy.select_action`` executes.
-  ``"dmpo_noise"``           the initial noise ``e`` ``(*B, horizon, A)``.
-  ``"dmpo_chain"``           (``K > 1`` only) the sampled intermediate chain states
-                             ``z_1 .. z_{K-1}``: ``(*B, K - 1, horizon, A)``.
-  ``"action_log_prob"``      ``log pi(action, chain | obs, e)`` ``(*B,)``.
-  ========================== ===============================================================
+* DMPO: ``sigma_k = model.exploration_std(z_k, obs, t_k)``, learned, in ``[sigma_min, sigma_max]``;
+  one step by default, ``a ~ N(e - u(e, 1, 0 | obs), sigma^2)``.
+* DPPO: ``sigma_k = max(std_k, min_std)`` with ``std_k`` the generator's own noise (the DDPM
+  posterior std; 0 for DDIM with ``eta = 0``): the denoising chain as an MDP, as in DPPO. Only the
+  last ``ft_steps`` transitions are fine-tuned: the first ``K - ft_steps`` run the frozen
+  pre-trained network (``frozen_model``) and are left out of the log-probability.
 
-Exploration (one step, the default): ``a ~ N(e - u(e, 1, 0 | obs), sigma^2)`` with
-``sigma = model.exploration_std(e, cond, t=1)`` in ``[sigma_min, sigma_max]``. With ``K`` steps on
-``t_k = 1 - k / K`` every jump ``z_{k+1} ~ N(z_k - (t_k - t_{k+1}) u(z_k, t_k, t_{k+1}), sigma_k^2)``
-adds such noise and the log-probability is the sum over the chain (DPPO-style). The intermediate
-states are full chunks; the last jump only matters on the executed rows, so its density is taken
-over those rows (the other rows of the chunk are never executed and carry no reward signal).
+They write, besides ``"action"``, ``"dmpo_noise"`` (``e``, ``(*B, horizon, A)``), ``"dmpo_chain"``
+(``K > 1``: ``z_1 .. z_{K-1}``, ``(*B, K - 1, horizon, A)``) and ``"action_log_prob"``, the sum of the
+fine-tuned transitions' Gaussian log-densities (the last one over the executed rows only: the other rows
+are never executed and carry no reward signal). :meth:`ChainActor.get_dist` rebuilds that
+distribution *with gradients* from the stored noise and chain, so
+:class:`~torchrl.objectives.ClipPPOLoss` computes ratios, entropy and ``kl_approx`` with its own machinery.
 
-:meth:`DMPOActor.get_dist` rebuilds that distribution *with gradients* from the stored noise and
-chain, so :class:`~torchrl.objectives.ClipPPOLoss` computes ratios, entropy and ``kl_approx`` with
-its own machinery. ``K = 1``: an ``Independent(Normal)`` over ``(n_action_steps, A)``; ``K > 1``:
-:class:`MeanFlowChainDistribution`.
+**FPO** (:class:`FPOActor`, a flow-matching checkpoint): the action is the flow sample from
+``e ~ N(0, I)`` (no added noise, no density); the actor stores the full chunk ``x`` and ``N`` draws
+``(tau_i, eps_i)`` with their conditional flow-matching losses ``L_old_i`` for the FPO ratio
+``exp(L_old - L_new)`` (:class:`~torchrl_ext.objectives.FPOLoss`).
 
-In deterministic exploration (``set_exploration_type(ExplorationType.DETERMINISTIC)``, also
-``MODE`` / ``MEAN``) the actor uses ``e = 0`` and no noise: the action is the clamped noise-free
-chunk ``DMPOPolicy.predict_action_chunk(obs, noise=0)`` would give (one network evaluation for
-``K = 1``).
-
-The network always runs in eval mode: PPO needs the ratio of unchanged parameters to be exactly 1,
-which dropout or random-shift augmentation would break.
+In deterministic exploration (``set_exploration_type(ExplorationType.DETERMINISTIC)``, also ``MODE`` /
+``MEAN``) every actor uses ``e = 0`` and no noise. The networks always run in eval mode: PPO needs the
+ratio of unchanged parameters to be exactly 1, which dropout or random-shift augmentation would break.
 """
 
 from __future__ import annotations
 
-import copy
-import json
-import math
 import os
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -56,91 +48,48 @@ from tensordict.nn import InteractionType, TensorDictModuleBase, interaction_typ
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torch import distributions as D
-from torchrl.modules import MLP, ValueOperator
 
 from lerobot_dmpo.configuration_dmpo import DMPOConfig
-from lerobot_dmpo.generative.meanflow import time_grid
-from lerobot_dmpo.modeling_dmpo import DMPOPolicy
+from lerobot_dmpo.generative.chain import Chain
+from lerobot_dmpo.modeling_dmpo import DMPOModel, DMPOPolicy
+
+from .checkpoint import load_dmpo_checkpoint
 
 __all__ = [
+    "ALGO_GENERATORS",
+    "ChainActor",
+    "ChainDistribution",
     "DMPOActor",
-    "DMPOValueNetwork",
-    "MeanFlowChainDistribution",
+    "DPPOActor",
+    "FPOActor",
     "SampledNoisePolicy",
-    "load_dmpo_checkpoint",
-    "make_dmpo_critic",
+    "make_gaussian_actor",
 ]
 
 NOISE_KEY = "dmpo_noise"
 CHAIN_KEY = "dmpo_chain"
+FPO_CHUNK_KEY = "fpo_chunk"
+FPO_TAU_KEY = "fpo_tau"
+FPO_EPS_KEY = "fpo_eps"
+FPO_LOSS_KEY = "fpo_cfm_loss"
 _DETERMINISTIC = (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN, InteractionType.MEDIAN)
 
-
-# ----------------------------------------------------------------------------- checkpoint loading
-def _read_config_json(pretrained: str | os.PathLike) -> dict[str, Any]:
-    path = Path(pretrained)
-    if path.is_dir():
-        cfg_file = path / "config.json"
-        if not cfg_file.is_file():
-            raise FileNotFoundError(
-                f"{path} has no config.json: pass a LeRobot `pretrained_model/` folder "
-                "(e.g. OUTPUT_DIR/checkpoints/last/pretrained_model) or a Hub repo id"
-            )
-    elif path.exists():
-        raise ValueError(f"{path} is a file; pass the checkpoint folder that contains config.json")
-    else:
-        from huggingface_hub import hf_hub_download
-
-        try:
-            cfg_file = Path(hf_hub_download(str(pretrained), "config.json"))
-        except Exception as err:  # offline, missing repo, ...
-            raise FileNotFoundError(
-                f"{pretrained!r} is neither a local checkpoint folder nor a reachable Hub repo id ({err})"
-            ) from err
-    with open(cfg_file) as f:
-        return json.load(f)
+# fine-tuning algorithm -> the generators (DMPOConfig.generator) its actor can fine-tune
+ALGO_GENERATORS: dict[str, tuple[str, ...]] = {
+    "dmpo": ("meanflow", "flow_matching"),
+    "dppo": ("diffusion",),
+    "fpo": ("flow_matching",),
+}
 
 
-def load_dmpo_checkpoint(
-    pretrained: str | os.PathLike, *, device: str | torch.device = "cpu"
-) -> tuple[DMPOPolicy, Any, Any]:
-    """Load ``(policy, preprocessor, postprocessor)`` from a ``dmpo`` checkpoint folder or Hub id.
+class ChainDistribution(D.Distribution):
+    """Density of a stochastic K-step chain, conditioned on its stored intermediate states.
 
-    The processors are the ones saved with the checkpoint (``policy_preprocessor.json`` /
-    ``policy_postprocessor.json``), loaded with LeRobot's ``make_pre_post_processors`` with the
-    device step pointed at ``device``, as ``lerobot-eval`` does.
-
-    Raises:
-        ValueError: the checkpoint is not a ``dmpo`` policy.
-        FileNotFoundError: no checkpoint at that path / id.
-    """
-    raw = _read_config_json(pretrained)
-    ptype = raw.get("type")
-    if ptype != "dmpo":
-        raise ValueError(
-            f"{pretrained} is a {ptype!r} policy checkpoint, not a 'dmpo' one; DMPO fine-tuning needs a "
-            "checkpoint trained with `lerobot-train --policy.type=dmpo`"
-        )
-    from lerobot.policies.factory import make_pre_post_processors
-
-    policy = DMPOPolicy.from_pretrained(str(pretrained))
-    policy.to(device)
-    overrides = {"device_processor": {"device": str(device)}}
-    pre, post = make_pre_post_processors(
-        policy.config, pretrained_path=str(pretrained), preprocessor_overrides=overrides
-    )
-    return policy, pre, post
-
-
-# ----------------------------------------------------------------------------- distributions
-class MeanFlowChainDistribution(D.Distribution):
-    """Density of a K-step stochastic MeanFlow chain, conditioned on its stored intermediate states.
-
-    ``log_prob(a) = sum_{k < K-1} log N(z_{k+1}; mu_k, sigma_k) + log N(a; mu_{K-1}, sigma_{K-1})``
-    where the ``z`` are the states stored at collection time (with gradients through ``mu`` and
-    ``sigma``). ``entropy()`` is the sum of the per-jump Gaussian entropies along the stored chain:
-    by the chain rule, a one-sample estimate of the entropy of the whole chain given ``e``.
-    ``sample``/``rsample`` draw the last jump only (the earlier states are fixed by conditioning).
+    ``log_prob(a) = sum_k log N(z_{k+1}; mu_k, sigma_k) + log N(a; mu_last, sigma_last)`` over the
+    fine-tuned transitions, where the ``z`` are the states stored at collection time (with gradients
+    through ``mu`` and ``sigma``). ``entropy()`` is the sum of the per-transition Gaussian entropies
+    along the stored chain: by the chain rule, a one-sample estimate of the chain's entropy given ``e``.
+    ``sample``/``rsample`` draw the last transition only (the earlier states are fixed by conditioning).
     """
 
     arg_constraints: dict = {}
@@ -178,27 +127,10 @@ class MeanFlowChainDistribution(D.Distribution):
         return self.final.mean
 
 
-# ----------------------------------------------------------------------------- actor
-class DMPOActor(TensorDictModuleBase):
-    """Stochastic MeanFlow actor for PPO fine-tuning of a ``dmpo`` checkpoint.
+class _PolicyActor(TensorDictModuleBase):
+    """What every checkpoint actor shares: the policy, its processors, observation reading, env checks."""
 
-    Args:
-        policy: the :class:`DMPOPolicy` to fine-tune. The actor trains ``policy.model`` in place
-            (``policy.ema_model``, if any, is left alone: call ``policy.sync_ema_from_model()``
-            before saving, as :func:`torchrl_ext.finetune.save_lerobot_checkpoint` does).
-
-    Keyword Args:
-        num_steps: sampler steps ``K`` (default: ``config.num_inference_steps``, 1 for DMPO).
-            :func:`torchrl_ext.finetune.save_lerobot_checkpoint` records it in the saved config.
-        init_from_ema: copy the EMA weights (what ``lerobot-eval`` runs) into ``policy.model``
-            before fine-tuning, so RL starts from the evaluated policy. Default ``True``.
-        preprocessor / postprocessor: the checkpoint's LeRobot pipelines, kept for the env
-            transform and for saving (set by :meth:`from_pretrained`).
-        observation_keys: observation keys to read (default: the policy's input keys).
-        action_key / log_prob_key / noise_key / chain_key: output keys (nested keys allowed).
-
-    Shapes: see the module docstring. Any number of leading batch dims is accepted.
-    """
+    algo = ""
 
     def __init__(
         self,
@@ -210,33 +142,32 @@ class DMPOActor(TensorDictModuleBase):
         postprocessor: Any = None,
         observation_keys: Sequence[NestedKey] | None = None,
         action_key: NestedKey = "action",
-        log_prob_key: NestedKey = "action_log_prob",
-        noise_key: NestedKey = NOISE_KEY,
-        chain_key: NestedKey = CHAIN_KEY,
-        exploration_sigma: tuple[float, float] | None = None,
     ):
         super().__init__()
         if not isinstance(policy, DMPOPolicy):
-            raise TypeError(f"DMPOActor needs a DMPOPolicy, got {type(policy).__name__}")
+            raise TypeError(f"{type(self).__name__} needs a DMPOPolicy, got {type(policy).__name__}")
         cfg: DMPOConfig = policy.config
+        allowed = ALGO_GENERATORS[self.algo]
+        if cfg.generator not in allowed:
+            fits = [a for a, gens in ALGO_GENERATORS.items() if cfg.generator in gens]
+            raise ValueError(
+                f"the checkpoint holds a generator={cfg.generator!r} policy but algo={self.algo!r} fine-tunes "
+                f"{' or '.join(allowed)} policies; use algo={' or '.join(map(repr, fits))} for this checkpoint"
+            )
         self.num_steps = int(num_steps or cfg.num_inference_steps)
         if self.num_steps < 1:
             raise ValueError(f"num_steps must be >= 1, got {num_steps}")
         if init_from_ema and policy.ema_model is not None:
             policy.model.load_state_dict(policy.ema_model.state_dict())
-        # The policy (with its EMA copy) is kept out of the module tree: only the trained network
-        # is a submodule, so loss modules see exactly the parameters that PPO updates.
+        # The policy (with its EMA copy) is kept out of the module tree: only the networks the actor
+        # uses are submodules, so loss modules see exactly the parameters that PPO updates.
         self.__dict__["_policy"] = policy
-        self.model = policy.model
-        self.preprocessor = preprocessor
-        self.postprocessor = postprocessor
+        self.model: DMPOModel = policy.model
+        self.preprocessor, self.postprocessor = preprocessor, postprocessor
         self.config = cfg
-        self.horizon = cfg.horizon
-        self.action_dim = policy.model.action_dim
-        self.n_action_steps = cfg.n_action_steps
-        self.n_obs_steps = cfg.n_obs_steps
+        self.horizon, self.action_dim = cfg.horizon, policy.model.action_dim
+        self.n_action_steps, self.n_obs_steps = cfg.n_action_steps, cfg.n_obs_steps
         self.window = slice(cfg.n_obs_steps - 1, cfg.n_obs_steps - 1 + cfg.n_action_steps)
-        self.clip = cfg.clip_sample_range
         model_keys = list(policy.model.input_keys)
         self.observation_keys = list(observation_keys) if observation_keys is not None else model_keys
         if len(self.observation_keys) != len(model_keys):
@@ -245,28 +176,11 @@ class DMPOActor(TensorDictModuleBase):
             )
         self._model_keys = model_keys
         self._image_keys = set(cfg.image_features)
-        self.action_key, self.log_prob_key = action_key, log_prob_key
-        self.noise_key, self.chain_key = noise_key, chain_key
+        self.action_key = action_key
         self.in_keys = list(self.observation_keys)
-        self.out_keys = [action_key, noise_key, log_prob_key] + ([chain_key] if self.num_steps > 1 else [])
-        if exploration_sigma is not None:
-            self.set_exploration_bounds(*exploration_sigma)
-        self.model.eval()
 
-    def set_exploration_bounds(self, sigma_min: float, sigma_max: float) -> None:
-        """Change ``[sigma_min, sigma_max]`` of the exploration std (config and network, so the saved
-        checkpoint records it). The std keeps its relative position inside the range."""
-        self.model.exploration_std.set_bounds(sigma_min, sigma_max)
-        for cfg in {id(self.config): self.config, id(self.policy.config): self.policy.config}.values():
-            cfg.exploration_sigma_min, cfg.exploration_sigma_max = float(sigma_min), float(sigma_max)
-        if self.policy.ema_model is not None:
-            self.policy.ema_model.exploration_std.set_bounds(sigma_min, sigma_max)
-
-    # -- construction ------------------------------------------------------------------------
     @classmethod
-    def from_pretrained(
-        cls, pretrained: str | os.PathLike, *, device: str | torch.device = "cpu", **kwargs
-    ) -> DMPOActor:
+    def from_pretrained(cls, pretrained: str | os.PathLike, *, device: str | torch.device = "cpu", **kwargs):
         """Actor from a ``dmpo`` checkpoint folder or Hub id, with its saved processors attached."""
         policy, pre, post = load_dmpo_checkpoint(pretrained, device=device)
         return cls(policy, preprocessor=pre, postprocessor=post, **kwargs)
@@ -276,21 +190,23 @@ class DMPOActor(TensorDictModuleBase):
         """The wrapped LeRobot policy (its ``.model`` is the network this actor trains)."""
         return self.__dict__["_policy"]
 
-    # TorchRL's PPO losses read these to set their action / log-prob keys.
     @property
-    def log_prob_keys(self) -> list[NestedKey]:
-        return [self.log_prob_key]
+    def clip(self) -> float:
+        return self.config.clip_sample_range
 
-    @property
-    def dist_sample_keys(self) -> list[NestedKey]:
-        return [self.action_key]
-
-    def train(self, mode: bool = True) -> DMPOActor:
+    def train(self, mode: bool = True):
         super().train(mode)
-        self.model.eval()  # see the module docstring
+        for m in self.children():
+            m.eval()  # see the module docstring
         return self
 
-    # -- maths -------------------------------------------------------------------------------
+    def prepare_for_saving(self) -> None:
+        """Put the fine-tuned state into the policy before it is saved as a LeRobot checkpoint: the
+        sampler steps become ``num_inference_steps`` and the trained weights the EMA copy LeRobot acts with."""
+        self.policy.config.num_inference_steps = self.num_steps
+        self.policy.sync_ema_from_model()
+
+    # -- helpers -----------------------------------------------------------------------------
     def _observations(self, td: TensorDictBase) -> tuple[dict[str, Tensor], torch.Size]:
         batch = td.batch_size
         obs = {}
@@ -298,7 +214,7 @@ class DMPOActor(TensorDictModuleBase):
             x = td.get(td_key, None)
             if x is None:
                 raise KeyError(
-                    f"DMPOActor reads observation {td_key!r} but the tensordict has keys "
+                    f"{type(self).__name__} reads observation {td_key!r} but the tensordict has keys "
                     f"{sorted(map(str, td.keys(True, True)))}; build the env with torchrl_ext.envs.make_dmpo_env "
                     "(which maps env observations to LeRobot keys) or pass observation_keys="
                 )
@@ -312,13 +228,6 @@ class DMPOActor(TensorDictModuleBase):
             obs[model_key] = x
         return self.policy.prepare_observation(obs), batch
 
-    def _step_mean(self, z: Tensor, t: Tensor, r: Tensor, cond: Tensor) -> Tensor:
-        """Mean of one jump ``z - (t - r) u(z, t, r)`` (Euler ``u(z, t, t)`` for flow matching)."""
-        return self.model.step_mean(z, t, r, cond)
-
-    def _sigma(self, z: Tensor, cond: Tensor, t: Tensor) -> Tensor:
-        return self.model.exploration_std(z, cond, t.expand(z.shape[0]))
-
     def _chunk_shape(self) -> tuple[int, int]:
         return self.horizon, self.action_dim
 
@@ -326,104 +235,31 @@ class DMPOActor(TensorDictModuleBase):
     def _unflatten(x: Tensor, batch: torch.Size) -> Tensor:
         return x.reshape((*batch, *x.shape[1:]))
 
-    def _jump(self, z: Tensor, k: int, grid: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
-        """Mean and std of jump ``k`` from state ``z`` (the last jump restricted to the executed rows)."""
-        mu = self._step_mean(z, grid[k], grid[k + 1], cond)
-        sigma = self._sigma(z, cond, grid[k])
-        if k == self.num_steps - 1:
-            mu, sigma = mu[:, self.window], sigma[:, self.window]
-        return mu, sigma
-
-    @torch.no_grad()
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs, batch = self._observations(tensordict)
-        cond = self.model.encode(obs)
-        n = cond.shape[0]
-        deterministic = interaction_type() in _DETERMINISTIC
-        shape = (n, *self._chunk_shape())
-        e = cond.new_zeros(shape) if deterministic else torch.randn(shape, device=cond.device, dtype=cond.dtype)
-        grid = time_grid(self.num_steps, device=cond.device, dtype=cond.dtype)
-        z, chain, log_prob = e, [], cond.new_zeros(n)
-        for k in range(self.num_steps):
-            mu, sigma = self._jump(z, k, grid, cond)
-            last = k == self.num_steps - 1
-            if deterministic:
-                x = mu.clamp(-self.clip, self.clip) if last else mu
-            else:
-                x = mu + sigma * torch.randn_like(mu)
-            # Same arithmetic as get_dist, so unchanged parameters give a ratio of exactly 1.
-            log_prob = log_prob + D.Independent(D.Normal(mu, sigma), 2).log_prob(x)
-            if not last:
-                chain.append(x)
-            z = x
-        tensordict.set(self.action_key, self._unflatten(z, batch))
-        tensordict.set(self.noise_key, self._unflatten(e, batch))
-        tensordict.set(self.log_prob_key, self._unflatten(log_prob, batch))
-        if self.num_steps > 1:
-            tensordict.set(self.chain_key, self._unflatten(torch.stack(chain, 1), batch))
-        return tensordict
-
-    def get_dist(self, tensordict: TensorDictBase) -> D.Distribution:
-        """Distribution of the stored action given the stored noise (and chain), with gradients."""
-        obs, batch = self._observations(tensordict)
-        e = tensordict.get(self.noise_key, None)
-        if e is None:
-            raise KeyError(
-                f"get_dist needs the initial noise {self.noise_key!r} that DMPOActor stored at collection time; "
-                "collect the data with this actor"
-            )
-        states = [e.reshape(-1, *self._chunk_shape())]
-        if self.num_steps > 1:
-            chain = tensordict.get(self.chain_key, None)
-            if chain is None:
-                raise KeyError(f"num_steps={self.num_steps} needs the stored chain {self.chain_key!r}")
-            states += list(chain.reshape(-1, self.num_steps - 1, *self._chunk_shape()).unbind(1))
-        cond = self.model.encode(obs)
-        grid = time_grid(self.num_steps, device=cond.device, dtype=cond.dtype)
-        prefix_lp = cond.new_zeros(cond.shape[0])
-        prefix_ent = cond.new_zeros(cond.shape[0])
-        for k in range(self.num_steps - 1):
-            mu, sigma = self._jump(states[k], k, grid, cond)
-            step = D.Independent(D.Normal(mu, sigma), 2)
-            prefix_lp = prefix_lp + step.log_prob(states[k + 1])
-            prefix_ent = prefix_ent + step.entropy()
-        mu, sigma = self._jump(states[-1], self.num_steps - 1, grid, cond)
-        final = D.Independent(D.Normal(self._unflatten(mu, batch), self._unflatten(sigma, batch)), 2)
-        if self.num_steps == 1:
-            return final
-        return MeanFlowChainDistribution(final, self._unflatten(prefix_lp, batch), self._unflatten(prefix_ent, batch))
+    def _noise(self, cond: Tensor, deterministic: bool) -> Tensor:
+        shape = (cond.shape[0], *self._chunk_shape())
+        return cond.new_zeros(shape) if deterministic else torch.randn(shape, device=cond.device, dtype=cond.dtype)
 
     @torch.no_grad()
     def sampled_noise_action(self, tensordict: TensorDictBase, generator: torch.Generator | None = None
                              ) -> TensorDictBase:
         """Write ``action`` as ``lerobot-eval`` acts with the saved checkpoint: ``e ~ N(0, I)`` (from
-        ``generator``), the ``num_steps`` sampler, the clamp, no exploration noise; the executed rows."""
+        ``generator``), the ``num_steps`` sampler (DDPM's own noise from ``generator`` too), the clamp,
+        no exploration noise; the executed rows."""
         obs, batch = self._observations(tensordict)
-        cond = self.model.encode(obs)
-        e = torch.randn((cond.shape[0], *self._chunk_shape()), generator=generator, dtype=cond.dtype).to(cond.device)
-        chunk = self.model.sample(cond, e, self.num_steps)
+        e = torch.randn((next(iter(obs.values())).shape[0], *self._chunk_shape()), generator=generator)
+        chunk = self.model.generate_actions(obs, noise=e.to(self.model_device), num_steps=self.num_steps,
+                                            generator=generator, **self._head())
         tensordict.set(self.action_key, self._unflatten(chunk[:, self.window], batch))
         return tensordict
 
-    def deterministic_chunk(self, tensordict: TensorDictBase, model: nn.Module | None = None,
-                            clamp: bool = False) -> tuple[Tensor, Tensor]:
-        """Noise-free chunk ``a(obs, e=0)`` ``(N, horizon, A)`` with gradients, and the embedding.
+    @property
+    def model_device(self) -> torch.device:
+        return next(self.model.parameters()).device
 
-        ``model`` defaults to this actor's network; the BC regulariser passes the frozen reference.
-        Unclamped by default (the regulariser wants gradients everywhere).
-        """
-        obs, _ = self._observations(tensordict)
-        net = self.model if model is None else model
-        cond = net.encode(obs)
-        z = cond.new_zeros(cond.shape[0], *self._chunk_shape())
-        grid = time_grid(self.num_steps, device=cond.device, dtype=cond.dtype)
-        for k in range(self.num_steps):
-            z = net.step_mean(z, grid[k], grid[k + 1], cond)
-        if clamp:
-            z = z.clamp(-self.clip, self.clip)
-        return z, cond
+    def _head(self) -> dict[str, Any]:
+        """Keyword arguments of ``DMPOModel.generate_actions`` for the frozen first steps (none here)."""
+        return {}
 
-    # -- env compatibility ---------------------------------------------------------------------
     def check_env(self, env) -> None:
         """Raise a clear error if ``env``'s observation keys / shapes or action shape do not fit.
 
@@ -463,17 +299,278 @@ class DMPOActor(TensorDictModuleBase):
             )
         if len(ashape) != 2 or ashape[0] not in (self.n_action_steps, -1):
             raise ValueError(
-                f"the env's action has shape {ashape}; DMPOActor emits chunks ({self.n_action_steps}, "
+                f"the env's action has shape {ashape}; {type(self).__name__} emits chunks ({self.n_action_steps}, "
                 f"{self.action_dim}): wrap the env with torchrl's MultiAction (make_dmpo_env does it)"
             )
 
 
-class SampledNoisePolicy(TensorDictModuleBase):
-    """The actor's policy as ``lerobot-eval`` runs the saved checkpoint (``e ~ N(0, I)`` from ``generator``,
-    no exploration noise), as a TensorDict module for ``env.rollout``; see
-    :meth:`DMPOActor.sampled_noise_action`."""
+class ChainActor(_PolicyActor):
+    """Stochastic chain actor for PPO (see the module docstring); :class:`DMPOActor` and
+    :class:`DPPOActor` choose the exploration std.
 
-    def __init__(self, actor: DMPOActor, generator: torch.Generator | None = None):
+    Args:
+        policy: the :class:`DMPOPolicy` to fine-tune; the actor trains ``policy.model`` in place
+            (``policy.ema_model`` is left alone until :meth:`prepare_for_saving`).
+
+    Keyword Args:
+        num_steps: chain steps ``K`` (default: the checkpoint's ``num_inference_steps``).
+        ft_steps: the last ``ft_steps`` transitions are fine-tuned (default: all ``K``); the first
+            ``K - ft_steps`` run a frozen copy of the pre-trained network, stored in the checkpoint
+            (``frozen_model``, ``frozen_chain_steps``) so ``lerobot-eval`` samples the same chain.
+        init_from_ema: copy the EMA weights (what ``lerobot-eval`` runs) into ``policy.model`` first.
+        preprocessor / postprocessor: the checkpoint's LeRobot pipelines (set by ``from_pretrained``).
+        observation_keys: observation keys to read (default: the policy's input keys).
+        action_key / log_prob_key / noise_key / chain_key: output keys (nested keys allowed).
+    """
+
+    def __init__(
+        self,
+        policy: DMPOPolicy,
+        *,
+        num_steps: int | None = None,
+        ft_steps: int | None = None,
+        init_from_ema: bool = True,
+        preprocessor: Any = None,
+        postprocessor: Any = None,
+        observation_keys: Sequence[NestedKey] | None = None,
+        action_key: NestedKey = "action",
+        log_prob_key: NestedKey = "action_log_prob",
+        noise_key: NestedKey = NOISE_KEY,
+        chain_key: NestedKey = CHAIN_KEY,
+    ):
+        super().__init__(policy, num_steps=num_steps, init_from_ema=init_from_ema, preprocessor=preprocessor,
+                         postprocessor=postprocessor, observation_keys=observation_keys, action_key=action_key)
+        ft = self.num_steps if ft_steps is None else int(ft_steps)
+        if not 1 <= ft <= self.num_steps:
+            raise ValueError(f"ft_steps must be in [1, num_steps={self.num_steps}], got {ft_steps}")
+        self.first_ft = self.num_steps - ft
+        self.frozen_model = policy.freeze_chain_head(self.first_ft) if self.first_ft else None
+        self.log_prob_key, self.noise_key, self.chain_key = log_prob_key, noise_key, chain_key
+        self.out_keys = [action_key, noise_key, log_prob_key] + ([chain_key] if self.num_steps > 1 else [])
+        self.train()
+
+    # TorchRL's PPO losses read these to set their action / log-prob keys.
+    @property
+    def log_prob_keys(self) -> list[NestedKey]:
+        return [self.log_prob_key]
+
+    @property
+    def dist_sample_keys(self) -> list[NestedKey]:
+        return [self.action_key]
+
+    def set_keys(self, **keys: NestedKey) -> None:
+        """Rename output keys (``action``, ``log_prob``, ``noise``, ``chain``); the losses call it."""
+        for name, value in keys.items():
+            setattr(self, f"{name}_key", value)
+        self.out_keys = ([self.action_key, self.noise_key, self.log_prob_key]
+                         + ([self.chain_key] if self.num_steps > 1 else []))
+
+    def chain(self) -> Chain:
+        return self.model.chain(self.num_steps)
+
+    def _head(self) -> dict[str, Any]:
+        return {"frozen": self.frozen_model, "frozen_steps": self.first_ft} if self.first_ft else {}
+
+    def prepare_for_saving(self) -> None:
+        super().prepare_for_saving()
+        self.policy.config.frozen_chain_steps = self.first_ft
+
+    def sigma(self, z: Tensor, cond: Tensor, k: int, gen_std: float, net: DMPOModel) -> Tensor:
+        """Exploration std of transition ``k`` from state ``z`` (full chunk shape)."""
+        raise NotImplementedError
+
+    def _transition(self, chain: Chain, z: Tensor, k: int, cond: Tensor, net: DMPOModel) -> tuple[Tensor, Tensor]:
+        """Mean and std of transition ``k`` (the last one restricted to the executed rows)."""
+        mu, gen_std = chain.step(net.u_fn(cond), z, k)
+        sigma = self.sigma(z, cond, k, gen_std, net)
+        if k == self.num_steps - 1:
+            mu, sigma = mu[:, self.window], sigma[:, self.window]
+        return mu, sigma
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs, batch = self._observations(tensordict)
+        cond = self.model.encode(obs)
+        cond_frozen = self.frozen_model.encode(obs) if self.first_ft else None
+        deterministic = interaction_type() in _DETERMINISTIC
+        e = self._noise(cond, deterministic)
+        chain = self.chain()
+        z, states, log_prob = e, [], cond.new_zeros(cond.shape[0])
+        for k in range(self.num_steps):
+            frozen = k < self.first_ft
+            net, c = (self.frozen_model, cond_frozen) if frozen else (self.model, cond)
+            mu, sigma = self._transition(chain, z, k, c, net)
+            last = k == self.num_steps - 1
+            if deterministic:
+                x = mu.clamp(-self.clip, self.clip) if last else mu
+            else:
+                x = mu + sigma * torch.randn_like(mu)
+            if not frozen:  # same arithmetic as get_dist, so unchanged parameters give a ratio of exactly 1
+                log_prob = log_prob + D.Independent(D.Normal(mu, sigma), 2).log_prob(x)
+            if not last:
+                states.append(x)
+            z = x
+        tensordict.set(self.action_key, self._unflatten(z, batch))
+        tensordict.set(self.noise_key, self._unflatten(e, batch))
+        tensordict.set(self.log_prob_key, self._unflatten(log_prob, batch))
+        if self.num_steps > 1:
+            tensordict.set(self.chain_key, self._unflatten(torch.stack(states, 1), batch))
+        return tensordict
+
+    def get_dist(self, tensordict: TensorDictBase) -> D.Distribution:
+        """Distribution of the stored action given the stored noise and chain, with gradients into the
+        fine-tuned transitions only."""
+        obs, batch = self._observations(tensordict)
+        e = tensordict.get(self.noise_key, None)
+        if e is None:
+            raise KeyError(
+                f"get_dist needs the initial noise {self.noise_key!r} that {type(self).__name__} stored at "
+                "collection time; collect the data with this actor"
+            )
+        states = [e.reshape(-1, *self._chunk_shape())]
+        if self.num_steps > 1:
+            stored = tensordict.get(self.chain_key, None)
+            if stored is None:
+                raise KeyError(f"num_steps={self.num_steps} needs the stored chain {self.chain_key!r}")
+            states += list(stored.reshape(-1, self.num_steps - 1, *self._chunk_shape()).unbind(1))
+        cond = self.model.encode(obs)
+        chain = self.chain()
+        prefix_lp = cond.new_zeros(cond.shape[0])
+        prefix_ent = cond.new_zeros(cond.shape[0])
+        for k in range(self.first_ft, self.num_steps - 1):
+            mu, sigma = self._transition(chain, states[k], k, cond, self.model)
+            step = D.Independent(D.Normal(mu, sigma), 2)
+            prefix_lp = prefix_lp + step.log_prob(states[k + 1])
+            prefix_ent = prefix_ent + step.entropy()
+        mu, sigma = self._transition(chain, states[-1], self.num_steps - 1, cond, self.model)
+        final = D.Independent(D.Normal(self._unflatten(mu, batch), self._unflatten(sigma, batch)), 2)
+        if self.first_ft == self.num_steps - 1:
+            return final
+        return ChainDistribution(final, self._unflatten(prefix_lp, batch), self._unflatten(prefix_ent, batch))
+
+    def deterministic_chunk(self, tensordict: TensorDictBase, model: nn.Module | None = None,
+                            clamp: bool = False) -> tuple[Tensor, Tensor]:
+        """Noise-free chunk ``a(obs, e=0)`` ``(N, horizon, A)`` with gradients, and the embedding.
+
+        ``model`` defaults to this actor's network; the BC regulariser passes the frozen reference.
+        Unclamped by default (the regulariser wants gradients everywhere).
+        """
+        obs, _ = self._observations(tensordict)
+        net = self.model if model is None else model
+        cond = net.encode(obs)
+        head = None
+        if self.first_ft:
+            with torch.no_grad():
+                head = self.frozen_model.u_fn(self.frozen_model.encode(obs))
+        z = self.chain().mean_path(net.u_fn(cond), cond.new_zeros(cond.shape[0], *self._chunk_shape()),
+                                   head_u_fn=head, head_steps=self.first_ft)
+        if clamp:
+            z = z.clamp(-self.clip, self.clip)
+        return z, cond
+
+
+class DMPOActor(ChainActor):
+    """DMPO's actor: the MeanFlow chain (one step by default) with a learned, bounded exploration std
+    ``model.exploration_std`` (see the module docstring). ``exploration_sigma=(min, max)`` changes the
+    bounds (config and network, so the saved checkpoint records them)."""
+
+    algo = "dmpo"
+
+    def __init__(self, policy: DMPOPolicy, *, exploration_sigma: tuple[float, float] | None = None, **kwargs):
+        super().__init__(policy, **kwargs)
+        if exploration_sigma is not None:
+            self.set_exploration_bounds(*exploration_sigma)
+
+    def set_exploration_bounds(self, sigma_min: float, sigma_max: float) -> None:
+        """Change ``[sigma_min, sigma_max]``; the std keeps its relative position inside the range."""
+        self.model.exploration_std.set_bounds(sigma_min, sigma_max)
+        for cfg in {id(self.config): self.config, id(self.policy.config): self.policy.config}.values():
+            cfg.exploration_sigma_min, cfg.exploration_sigma_max = float(sigma_min), float(sigma_max)
+        if self.policy.ema_model is not None:
+            self.policy.ema_model.exploration_std.set_bounds(sigma_min, sigma_max)
+
+    def sigma(self, z, cond, k, gen_std, net):
+        t = self.chain().times[k].to(device=z.device, dtype=z.dtype)
+        return net.exploration_std(z, cond, t.expand(z.shape[0]))
+
+
+class DPPOActor(ChainActor):
+    """DPPO's actor: the denoising chain as an MDP, ``sigma_k = max(std_k, min_std)`` (fixed, the
+    generator's own noise bounded below), the last ``ft_steps`` transitions fine-tuned."""
+
+    algo = "dppo"
+
+    def __init__(self, policy: DMPOPolicy, *, min_std: float = 0.1, **kwargs):
+        if min_std <= 0:
+            raise ValueError(f"min_std must be > 0 (it keeps every transition's density finite), got {min_std}")
+        self.min_std = float(min_std)
+        super().__init__(policy, **kwargs)
+
+    def sigma(self, z, cond, k, gen_std, net):
+        return torch.full_like(z, max(gen_std, self.min_std))
+
+
+class FPOActor(_PolicyActor):
+    """FPO's actor for a ``flow_matching`` checkpoint: the Euler-sampled chunk from ``e ~ N(0, I)`` and,
+    for the ratio, ``num_draws`` draws ``(tau, eps)`` with their conditional flow-matching losses
+    ``L_old`` (the mean over the chunk's elements of ``||u(z_tau, tau, tau) - (eps - x)||^2``,
+    ``z_tau = (1 - tau) x + tau eps``).
+
+    Writes ``action`` (executed rows), ``fpo_chunk`` ``(*B, horizon, A)`` (the clamped sample ``x``),
+    ``fpo_tau`` ``(*B, N)``, ``fpo_eps`` ``(*B, N, horizon, A)`` and ``fpo_cfm_loss`` ``(*B, N)``.
+    """
+
+    algo = "fpo"
+
+    def __init__(self, policy: DMPOPolicy, *, num_draws: int = 8, chunk_key: NestedKey = FPO_CHUNK_KEY,
+                 tau_key: NestedKey = FPO_TAU_KEY, eps_key: NestedKey = FPO_EPS_KEY,
+                 cfm_loss_key: NestedKey = FPO_LOSS_KEY, **kwargs):
+        super().__init__(policy, **kwargs)
+        if num_draws < 1:
+            raise ValueError(f"num_draws must be >= 1, got {num_draws}")
+        self.num_draws = int(num_draws)
+        self.chunk_key, self.tau_key, self.eps_key, self.cfm_loss_key = chunk_key, tau_key, eps_key, cfm_loss_key
+        self.out_keys = [self.action_key, chunk_key, tau_key, eps_key, cfm_loss_key]
+        self.train()
+
+    def set_keys(self, **keys: NestedKey) -> None:
+        for name, value in keys.items():
+            setattr(self, f"{name}_key", value)
+        self.out_keys = [self.action_key, self.chunk_key, self.tau_key, self.eps_key, self.cfm_loss_key]
+
+    def cfm_losses(self, obs: dict[str, Tensor], chunk: Tensor, tau: Tensor, eps: Tensor) -> Tensor:
+        """``(N_batch, num_draws)`` conditional flow-matching losses of ``chunk`` (with gradients)."""
+        n, d = tau.shape
+        cond = self.model.encode(obs)
+        x = chunk.unsqueeze(1).expand(n, d, *chunk.shape[1:]).reshape(n * d, *chunk.shape[1:])
+        t = tau.reshape(n * d)
+        e = eps.reshape(n * d, *chunk.shape[1:])
+        z = (1 - t)[:, None, None] * x + t[:, None, None] * e
+        u = self.model.u(z, t, t, cond.repeat_interleave(d, dim=0))
+        return (u - (e - x)).pow(2).flatten(1).mean(dim=1).reshape(n, d)
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs, batch = self._observations(tensordict)
+        cond = self.model.encode(obs)
+        deterministic = interaction_type() in _DETERMINISTIC
+        chunk = self.model.chain(self.num_steps).sample(self.model.u_fn(cond), self._noise(cond, deterministic))
+        n = chunk.shape[0]
+        tau = torch.rand(n, self.num_draws, device=chunk.device, dtype=chunk.dtype)
+        eps = torch.randn(n, self.num_draws, *chunk.shape[1:], device=chunk.device, dtype=chunk.dtype)
+        loss_old = self.cfm_losses(obs, chunk, tau, eps)
+        for key, value in ((self.action_key, chunk[:, self.window]), (self.chunk_key, chunk), (self.tau_key, tau),
+                           (self.eps_key, eps), (self.cfm_loss_key, loss_old)):
+            tensordict.set(key, self._unflatten(value, batch))
+        return tensordict
+
+
+class SampledNoisePolicy(TensorDictModuleBase):
+    """An actor's policy as ``lerobot-eval`` runs the saved checkpoint (``e ~ N(0, I)`` from ``generator``,
+    no exploration noise), as a TensorDict module for ``env.rollout``; see
+    :meth:`ChainActor.sampled_noise_action`."""
+
+    def __init__(self, actor: _PolicyActor, generator: torch.Generator | None = None):
         super().__init__()
         self.__dict__["_actor"] = actor  # not a submodule: this wrapper owns no parameters
         self.generator = generator
@@ -483,94 +580,20 @@ class SampledNoisePolicy(TensorDictModuleBase):
         return self.__dict__["_actor"].sampled_noise_action(tensordict, generator=self.generator)
 
 
-# ----------------------------------------------------------------------------- critic
-class DMPOValueNetwork(nn.Module):
-    """State-value network ``V(obs)`` on the same (normalised) observation keys as the actor.
+def make_gaussian_actor(obs_key: NestedKey, obs_dim: int, action_spec, *, hidden_sizes: Sequence[int] = (256, 256)):
+    """TorchRL's stock Gaussian policy (``ProbabilisticActor`` + ``TanhNormal`` on an MLP), the from-scratch
+    PPO baseline; actions in ``[-1, 1]``."""
+    from tensordict.nn import NormalParamExtractor, TensorDictModule
+    from torchrl.envs.utils import ExplorationType
+    from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
 
-    State inputs (any history) are flattened and concatenated into an MLP; with ``encoder`` (e.g.
-    a copy of the policy's observation encoder, required for images) the MLP runs on its embedding.
-    ``forward(*obs)`` takes the tensors in ``keys`` order with any leading batch dims.
-    """
+    act_dim = action_spec.shape[-1]
+    net = nn.Sequential(MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=list(hidden_sizes),
+                            activation_class=nn.Tanh), NormalParamExtractor())
+    return ProbabilisticActor(
+        TensorDictModule(net, in_keys=[obs_key], out_keys=["loc", "scale"]),
+        spec=action_spec, in_keys=["loc", "scale"], distribution_class=TanhNormal,
+        distribution_kwargs={"low": -1.0, "high": 1.0}, return_log_prob=True,
+        default_interaction_type=ExplorationType.RANDOM,
+    )
 
-    def __init__(
-        self,
-        feature_ndims: Sequence[int],
-        in_dim: int,
-        *,
-        hidden_sizes: Sequence[int] = (256, 256),
-        activation: type[nn.Module] = nn.Tanh,
-        encoder: nn.Module | None = None,
-        encoder_keys: Sequence[str] | None = None,
-    ):
-        super().__init__()
-        self.feature_ndims = list(feature_ndims)
-        self.encoder = encoder
-        self.encoder_keys = list(encoder_keys or [])
-        self.mlp = MLP(in_features=in_dim, out_features=1, num_cells=list(hidden_sizes), activation_class=activation)
-        for m in self.mlp.modules():
-            if isinstance(m, nn.Linear):
-                nn.init.orthogonal_(m.weight, math.sqrt(2))
-                nn.init.zeros_(m.bias)
-        last = [m for m in self.mlp.modules() if isinstance(m, nn.Linear)][-1]
-        nn.init.orthogonal_(last.weight, 1.0)
-
-    def forward(self, *obs: Tensor) -> Tensor:
-        nd = self.feature_ndims[0]
-        batch = obs[0].shape[: obs[0].ndim - nd]
-        if self.encoder is None:
-            x = torch.cat([o.reshape(*batch, -1) for o, _ in zip(obs, self.feature_ndims, strict=True)], -1)
-        else:
-            flat = {}
-            for key, o, fnd in zip(self.encoder_keys, obs, self.feature_ndims, strict=True):
-                o = o.reshape(-1, *o.shape[o.ndim - fnd:])
-                flat[key] = o
-            x = self.encoder(flat).reshape(*batch, -1)
-        return self.mlp(x)
-
-
-def make_dmpo_critic(
-    actor: DMPOActor,
-    *,
-    hidden_sizes: Sequence[int] = (256, 256),
-    activation: type[nn.Module] = nn.Tanh,
-    use_policy_encoder: bool | None = None,
-    value_key: NestedKey = "state_value",
-) -> ValueOperator:
-    """A :class:`~torchrl.modules.ValueOperator` ``V(obs) -> value_key`` for ``actor``'s observations.
-
-    ``use_policy_encoder`` (default: only if the policy sees images) starts the critic from an
-    independent *copy* of the pre-trained observation encoder (the actor's weights are untouched
-    by the critic loss); otherwise the critic is an MLP on the concatenated state vectors.
-    """
-    cfg = actor.config
-    images = bool(cfg.image_features)
-    if use_policy_encoder is None:
-        use_policy_encoder = images
-    if images and not use_policy_encoder:
-        raise ValueError("the policy sees images: the critic needs an image encoder (use_policy_encoder=True)")
-    hist = 1 if cfg.n_obs_steps > 1 else 0
-    ndims = [(3 if k in actor._image_keys else 1) + hist for k in actor._model_keys]
-    if use_policy_encoder:
-        encoder = copy.deepcopy(actor.model.encoder).requires_grad_(True)
-        net = _PreparedEncoder(encoder, actor._model_keys, cfg.n_obs_steps)
-        in_dim = actor.model.encoder.out_dim
-        module = DMPOValueNetwork(ndims, in_dim, hidden_sizes=hidden_sizes, activation=activation,
-                                  encoder=net, encoder_keys=actor._model_keys)
-    else:
-        in_dim = sum(int(cfg.input_features[k].shape[0]) * cfg.n_obs_steps for k in actor._model_keys)
-        module = DMPOValueNetwork(ndims, in_dim, hidden_sizes=hidden_sizes, activation=activation)
-    return ValueOperator(module, in_keys=list(actor.observation_keys), out_keys=[value_key])
-
-
-class _PreparedEncoder(nn.Module):
-    """Policy-encoder copy that accepts observations with or without the history axis."""
-
-    def __init__(self, encoder: nn.Module, keys: Sequence[str], n_obs_steps: int):
-        super().__init__()
-        self.encoder, self.keys, self.n_obs_steps = encoder, list(keys), n_obs_steps
-
-    def forward(self, obs: dict[str, Tensor]) -> Tensor:
-        if self.n_obs_steps == 1:
-            obs = {k: v.unsqueeze(1) for k, v in obs.items()}
-        self.encoder.eval()
-        return self.encoder(obs)

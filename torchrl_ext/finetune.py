@@ -2,11 +2,17 @@
 
     dmpo-finetune --checkpoint=outputs/bc/checkpoints/last/pretrained_model --task=FetchReach-v4 \\
         --output_dir=outputs/ppo --total_env_steps=100000
+    dmpo-finetune --algo=dppo --checkpoint=<a generator=diffusion checkpoint> --num_inference_steps=10 ...
+    dmpo-finetune --algo=fpo --checkpoint=<a generator=flow_matching checkpoint> --num_inference_steps=10 ...
 
-Collector (TorchRL) -> GAE -> :class:`~torchrl_ext.objectives.dmpo.DMPOLoss` (clipped PPO + BC to
-the frozen BC policy + optional dispersive term), separate Adam optimisers for actor and critic,
-grad clipping, critic warm-up (the first ``critic_warmup_iters`` iterations train the critic
-only), target-KL early stopping of the PPO epochs, periodic deterministic evaluation.
+``--algo`` picks the actor and loss (the checkpoint must hold the matching generator; a mismatch is
+refused with both names): ``dmpo`` (:class:`~torchrl_ext.actors.DMPOActor` +
+:class:`~torchrl_ext.objectives.DMPOLoss`: clipped PPO + BC to the frozen BC policy + optional
+dispersive term), ``dppo`` (:class:`~torchrl_ext.actors.DPPOActor` + :class:`~torchrl_ext.objectives.DPPOLoss`)
+or ``fpo`` (:class:`~torchrl_ext.actors.FPOActor` + :class:`~torchrl_ext.objectives.FPOLoss`).
+Collector (TorchRL) -> GAE -> :func:`torchrl_ext.ppo.ppo_update` (separate Adam optimisers for actor
+and critic, grad clipping, critic warm-up: the first ``critic_warmup_iters`` iterations train the
+critic only, target-KL early stopping of the PPO epochs) -> periodic held-out evaluation.
 
 Time is counted in *env steps*; one policy decision (a "macro step", what the collector counts)
 executes ``n_action_steps`` env steps, and GAE discounts macro steps with
@@ -32,8 +38,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import pickle
-import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -42,7 +46,9 @@ from typing import Any
 
 import torch
 
-__all__ = ["FinetuneConfig", "evaluate", "main", "run", "save_lerobot_checkpoint"]
+__all__ = ["ALGOS", "FinetuneConfig", "main", "run"]
+
+ALGOS = ("dmpo", "dppo", "fpo")
 
 
 @dataclass
@@ -50,6 +56,7 @@ class FinetuneConfig:
     """Options of ``dmpo-finetune`` (``--name=value`` on the command line)."""
 
     checkpoint: str = ""  # BC checkpoint: a pretrained_model/ folder or a Hub repo id
+    algo: str = "dmpo"  # dmpo | dppo (diffusion checkpoints) | fpo (flow_matching checkpoints)
     task: str = ""  # registry task (lerobot_dmpo.envs.tasks: PickCube-v1, FetchPickAndPlace-v4, ...) or "toy_reach"
     output_dir: str = "outputs/dmpo_finetune"
     resume: bool = False
@@ -62,8 +69,12 @@ class FinetuneConfig:
     parallel: bool = False  # ParallelEnv (processes) instead of SerialEnv
     max_episode_steps: int | None = None  # default: the task's
     num_inference_steps: int | None = None  # sampler steps K (default: the checkpoint's)
-    exploration_sigma_min: float | None = None  # exploration std bounds (default: the checkpoint's)
+    exploration_sigma_min: float | None = None  # dmpo: exploration std bounds (default: the checkpoint's)
     exploration_sigma_max: float | None = None
+    ft_steps: int | None = None  # dmpo / dppo: fine-tune the last ft_steps chain steps (default: all)
+    dppo_min_std: float = 0.1  # dppo: std of every denoising transition is max(its own std, this)
+    fpo_num_draws: int = 8  # fpo: (tau, eps) draws per action for the CFM-loss ratio
+    fpo_ratio_mode: str = "mean"  # fpo: mean | per_draw
 
     # PPO
     total_env_steps: int = 100_000
@@ -85,7 +96,7 @@ class FinetuneConfig:
 
     # regularisers
     bc_schedule: str = "exponential"  # constant | linear | exponential
-    bc_coeff: float = 0.1
+    bc_coeff: float = 0.1  # dmpo only
     bc_final: float = 0.0
     bc_decay_iters: int = 50  # linear: iterations to reach bc_final
     bc_rate: float = 0.95  # exponential: factor per iteration
@@ -98,101 +109,14 @@ class FinetuneConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"--algo={self.algo!r} is unknown; choose one of {ALGOS}")
         for name in ("num_envs", "env_steps_per_batch", "num_epochs", "minibatch_size", "total_env_steps",
                      "eval_episodes", "torch_threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise ValueError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {self.gamma}, {self.gae_lambda}")
-
-
-# ----------------------------------------------------------------------------- checkpoints
-def save_lerobot_checkpoint(actor, path: str | os.PathLike) -> Path:
-    """Save the fine-tuned policy as a LeRobot checkpoint (config, safetensors, processors).
-
-    Copies the trained weights into the EMA copy first (``sync_ema_from_model``), since LeRobot
-    acts with the EMA weights, and records the actor's sampler steps as ``num_inference_steps``
-    so the checkpoint samples the way it was fine-tuned.
-    """
-    path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
-    policy = actor.policy
-    policy.config.num_inference_steps = actor.num_steps
-    policy.sync_ema_from_model()
-    policy.save_pretrained(path)
-    if actor.preprocessor is not None:
-        actor.preprocessor.save_pretrained(path)
-    if actor.postprocessor is not None:
-        actor.postprocessor.save_pretrained(path)
-    return path
-
-
-def _save_checkpoint(out_dir: Path, iteration: int, actor, training_state: dict[str, Any]) -> Path:
-    """Write ``checkpoints/<iteration>`` completely, then point ``checkpoints/last`` at it."""
-    ckpt_root = out_dir / "checkpoints"
-    final = ckpt_root / f"{iteration:06d}"
-    tmp = ckpt_root / f".tmp_{iteration:06d}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    save_lerobot_checkpoint(actor, tmp / "pretrained_model")
-    torch.save(training_state, tmp / "training_state.pt")
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    link_tmp = ckpt_root / ".last_tmp"
-    if link_tmp.is_symlink() or link_tmp.exists():
-        link_tmp.unlink()
-    os.symlink(final.name, link_tmp)
-    os.replace(link_tmp, ckpt_root / "last")
-    return final
-
-
-# ----------------------------------------------------------------------------- evaluation
-@torch.no_grad()
-def evaluate(actor, env, num_episodes: int, seed: int) -> dict[str, float]:
-    """Evaluate the actor on an unbatched env, episode ``i`` on env seed ``seed + i``:
-
-    * ``eval_success`` / ``eval_return``: deterministic (a DMPO actor: ``e = 0`` and no exploration
-      noise; any other TorchRL actor: its deterministic action, e.g. a Gaussian's mean);
-    * for a :class:`~torchrl_ext.actors.DMPOActor` also ``eval_sampled_success`` /
-      ``eval_sampled_return``: as ``lerobot-eval`` runs the saved checkpoint, ``e ~ N(0, I)`` (seeded
-      per episode from its own generator, so the training RNG stream does not depend on how often one
-      evaluates) and no exploration noise.
-    """
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    from .actors import DMPOActor, SampledNoisePolicy
-
-    out: dict[str, float] = {}
-    modes = (("eval", False), ("eval_sampled", True)) if isinstance(actor, DMPOActor) else (("eval", False),)
-    for prefix, sampled in modes:
-        successes, returns, lengths = [], [], []
-        for i in range(num_episodes):
-            env.set_seed(seed + i)
-            if sampled:
-                policy = SampledNoisePolicy(actor, torch.Generator().manual_seed(seed + i))
-                ro = env.rollout(100_000, policy, break_when_any_done=True)
-            else:
-                with set_exploration_type(ExplorationType.DETERMINISTIC):
-                    ro = env.rollout(100_000, actor, break_when_any_done=True)
-            successes.append(bool(ro["next", "is_success"].any()))
-            returns.append(float(ro["next", "reward"].sum()))
-            lengths.append(int(ro.shape[-1]))
-        out[f"{prefix}_success"] = sum(successes) / len(successes)
-        out[f"{prefix}_return"] = sum(returns) / len(returns)
-        out[f"{prefix}_decisions"] = sum(lengths) / len(lengths)
-    return out
-
-
-def _episode_stats(data) -> dict[str, float]:
-    done = data["next", "done"].squeeze(-1)
-    if not done.any():
-        return {}
-    return {
-        "train_return": float(data["next", "episode_reward"].squeeze(-1)[done].mean()),
-        "train_success": float(data["next", "is_success"].squeeze(-1)[done].float().mean()),
-        "train_episodes": int(done.sum()),
-    }
 
 
 def plot_curve(metrics_file: Path, out_png: Path) -> None:
@@ -243,29 +167,39 @@ def _truncate_metrics(metrics_file: Path, iteration: int) -> None:
 def _build(cfg: FinetuneConfig, checkpoint: str, init_from_ema: bool):
     from torchrl.objectives.value import GAE
 
-    from .actors import DMPOActor, make_dmpo_critic
+    from .actors import DMPOActor, DPPOActor, FPOActor
+    from .critics import make_dmpo_critic
     from .envs import make_dmpo_env
-    from .objectives.dmpo import BCSchedule, DMPOLoss
+    from .objectives import BCSchedule, DMPOLoss, DPPOLoss, FPOLoss
 
-    sigma = (cfg.exploration_sigma_min, cfg.exploration_sigma_max)
-    actor = DMPOActor.from_pretrained(checkpoint, device=cfg.device, num_steps=cfg.num_inference_steps,
-                                      init_from_ema=init_from_ema)
-    if sigma != (None, None):
-        lo = sigma[0] if sigma[0] is not None else actor.config.exploration_sigma_min
-        hi = sigma[1] if sigma[1] is not None else actor.config.exploration_sigma_max
-        actor.set_exploration_bounds(lo, hi)
+    common = {"device": cfg.device, "num_steps": cfg.num_inference_steps, "init_from_ema": init_from_ema}
+    ppo_kwargs = {"clip_epsilon": cfg.clip_epsilon, "loss_critic_type": cfg.loss_critic_type,
+                  "normalize_advantage": cfg.normalize_advantage, "critic_coeff": 1.0}
+    if cfg.algo == "fpo":
+        actor = FPOActor.from_pretrained(checkpoint, num_draws=cfg.fpo_num_draws, **common)
+    elif cfg.algo == "dppo":
+        actor = DPPOActor.from_pretrained(checkpoint, min_std=cfg.dppo_min_std, ft_steps=cfg.ft_steps, **common)
+    else:
+        actor = DMPOActor.from_pretrained(checkpoint, ft_steps=cfg.ft_steps, **common)
+        sigma = (cfg.exploration_sigma_min, cfg.exploration_sigma_max)
+        if sigma != (None, None):
+            lo = sigma[0] if sigma[0] is not None else actor.config.exploration_sigma_min
+            hi = sigma[1] if sigma[1] is not None else actor.config.exploration_sigma_max
+            actor.set_exploration_bounds(lo, hi)
     critic = make_dmpo_critic(actor).to(cfg.device)
     env = make_dmpo_env(cfg.task, actor, num_envs=cfg.num_envs, parallel=cfg.parallel,
                         max_episode_steps=cfg.max_episode_steps, device=cfg.device)
     eval_env = make_dmpo_env(cfg.task, actor, num_envs=1, max_episode_steps=cfg.max_episode_steps,
                              device=cfg.device)
-    schedule = BCSchedule(cfg.bc_schedule, initial=cfg.bc_coeff, final=cfg.bc_final,
-                          num_steps=cfg.bc_decay_iters, rate=cfg.bc_rate)
-    loss = DMPOLoss(
-        actor, critic, bc_schedule=schedule, dispersive_coeff=cfg.dispersive_coeff,
-        clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff, loss_critic_type=cfg.loss_critic_type,
-        normalize_advantage=cfg.normalize_advantage, critic_coeff=1.0,
-    )
+    if cfg.algo == "fpo":
+        loss = FPOLoss(actor, critic, ratio_mode=cfg.fpo_ratio_mode, **ppo_kwargs)
+    elif cfg.algo == "dppo":
+        loss = DPPOLoss(actor, critic, entropy_coeff=cfg.entropy_coeff, **ppo_kwargs)
+    else:
+        schedule = BCSchedule(cfg.bc_schedule, initial=cfg.bc_coeff, final=cfg.bc_final,
+                              num_steps=cfg.bc_decay_iters, rate=cfg.bc_rate)
+        loss = DMPOLoss(actor, critic, bc_schedule=schedule, dispersive_coeff=cfg.dispersive_coeff,
+                        entropy_coeff=cfg.entropy_coeff, **ppo_kwargs)
     gamma = cfg.gamma ** actor.n_action_steps
     gae = GAE(gamma=gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
     actor_params = [p for p in actor.parameters() if p.requires_grad]
@@ -284,7 +218,9 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
 
     from lerobot_dmpo.envs.tasks import held_out_seed
 
+    from .checkpoint import load_training_state, save_training_checkpoint
     from .envs import executed_env_steps
+    from .ppo import PPOUpdateConfig, episode_stats, evaluate, ppo_update
 
     torch.set_num_threads(cfg.torch_threads)
     out_dir = Path(cfg.output_dir)
@@ -293,14 +229,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     if cfg.resume:
         if not last.exists():
             raise FileNotFoundError(f"--resume=true but {last} does not exist; nothing to resume in {out_dir}")
-        state_file = last / "training_state.pt"
-        try:
-            state = torch.load(state_file, weights_only=False)
-        except (RuntimeError, EOFError, OSError, pickle.UnpicklingError) as e:
-            raise ValueError(
-                f"cannot read {state_file} ({e}); the last checkpoint is damaged: point {last} at an "
-                "earlier checkpoints/<iteration> folder, or start a new run in another --output_dir"
-            ) from e
+        state = load_training_state(last / "training_state.pt")
         checkpoint = str(last / "pretrained_model")
     else:
         if not cfg.checkpoint:
@@ -333,7 +262,8 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     n_exec = actor.n_action_steps
     frames_per_batch = max(cfg.num_envs, (cfg.env_steps_per_batch // n_exec) // cfg.num_envs * cfg.num_envs)
     minibatch = min(cfg.minibatch_size, frames_per_batch)
-    num_minibatches = max(1, frames_per_batch // minibatch)
+    update_cfg = PPOUpdateConfig(num_epochs=cfg.num_epochs, minibatch_size=minibatch, target_kl=cfg.target_kl,
+                                 max_grad_norm=cfg.max_grad_norm)
     remaining = cfg.total_env_steps - env_steps
     metrics_file = out_dir / "metrics.jsonl"
     if state is not None and metrics_file.is_file():
@@ -376,47 +306,13 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
                     data["next", "reward"] = data["next", "reward"] * cfg.reward_scale
                 with torch.no_grad():
                     gae(data)
-                row: dict[str, Any] = {"iteration": iteration, "env_steps": env_steps, **_episode_stats(data)}
-                buffer.empty()
-                buffer.extend(data.reshape(-1))
+                row: dict[str, Any] = {"iteration": iteration, "env_steps": env_steps, **episode_stats(data)}
                 train_actor = iteration > cfg.critic_warmup_iters
-                stats: dict[str, list[float]] = {}
-                stopped_early = False
-                epochs_done = 0
-                for _ in range(cfg.num_epochs):
-                    for _ in range(num_minibatches):
-                        mb = buffer.sample()
-                        out = loss(mb)
-                        kl = float(out["approx_kl"])
-                        if train_actor and cfg.target_kl is not None and kl > 1.5 * cfg.target_kl:
-                            stopped_early = True
-                            break
-                        critic_loss = out["loss_critic"]
-                        actor_loss = out["loss_objective"] + out["loss_bc"]
-                        if "loss_entropy" in out.keys():
-                            actor_loss = actor_loss + out["loss_entropy"]
-                        actor_loss = actor_loss + out["loss_dispersive"]  # 0 while its coefficient is 0
-                        actor_opt.zero_grad(set_to_none=True)
-                        critic_opt.zero_grad(set_to_none=True)
-                        (critic_loss + actor_loss if train_actor else critic_loss).backward()
-                        torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg.max_grad_norm)
-                        critic_opt.step()
-                        if train_actor:
-                            gn = torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
-                            actor_opt.step()
-                            stats.setdefault("actor_grad_norm", []).append(float(gn))
-                        for key in ("approx_kl", "kl_approx", "clip_fraction", "explained_variance", "loss_critic",
-                                    "loss_objective", "loss_bc", "bc_mse", "entropy", "ESS"):
-                            if key in out.keys():
-                                stats.setdefault(key, []).append(float(out[key].detach().mean()))
-                    if stopped_early:
-                        break
-                    epochs_done += 1
-                if train_actor:
+                row.update(ppo_update(loss, data, buffer, actor_opt, critic_opt, update_cfg, train_actor=train_actor))
+                if train_actor and hasattr(loss, "step_schedule"):
                     loss.step_schedule()
-                row.update({k: sum(v) / len(v) for k, v in stats.items()})
-                row.update({"epochs": epochs_done, "early_stop": stopped_early, "actor_trained": train_actor,
-                            "bc_coeff": float(loss.bc_coeff)})
+                if hasattr(loss, "bc_coeff"):
+                    row["bc_coeff"] = float(loss.bc_coeff)
                 now = time.perf_counter()
                 row["fps"] = steps / max(now - t_iter, 1e-9)
                 if cfg.eval_every and iteration % cfg.eval_every == 0:
@@ -429,7 +325,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
                                                             "approx_kl", "clip_fraction", "explained_variance",
                                                             "loss_critic", "fps") if k in row})
                 if cfg.save_every and iteration % cfg.save_every == 0:
-                    _save_checkpoint(out_dir, iteration, actor, training_state())
+                    save_training_checkpoint(out_dir, iteration, actor, training_state())
                 if env_steps >= cfg.total_env_steps:
                     break
         finally:
@@ -438,7 +334,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     final_eval = evaluate(actor, eval_env, cfg.eval_episodes, eval_seed)
     log({"iteration": iteration, "env_steps": env_steps, "final": True, **final_eval})
     history["final_eval"] = final_eval
-    ckpt = _save_checkpoint(out_dir, iteration, actor, training_state())
+    ckpt = save_training_checkpoint(out_dir, iteration, actor, training_state())
     plot_curve(metrics_file, out_dir / "curve.png")
     eval_env.close()
     if not env.is_closed:

@@ -103,7 +103,7 @@ def gaussian_ppo(task: str, total_env_steps: int, *, eval_every_steps: int, eval
     from torchrl.objectives.value import GAE
 
     from torchrl_ext.envs import make_base_env, task_env_factory
-    from torchrl_ext.finetune import evaluate
+    from torchrl_ext.ppo import evaluate
 
     torch.set_num_threads(threads)
     torch.manual_seed(seed)

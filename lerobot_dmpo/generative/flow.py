@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .meanflow import MeanFlowLossConfig, VelocityFn, _bcast, interpolate, sample_times, time_grid
+from .meanflow import MeanFlowLossConfig, VelocityFn, _bcast, interpolate, sample_times
 
 
 def flow_matching_loss(
@@ -37,14 +37,3 @@ def euler_step(u_fn: VelocityFn, z: Tensor, t: float | Tensor, r: float | Tensor
     t_vec = torch.as_tensor(t, device=z.device, dtype=z.dtype).expand(b)
     r_vec = torch.as_tensor(r, device=z.device, dtype=z.dtype).expand(b)
     return z - _bcast(t_vec - r_vec, z) * u_fn(z, t_vec, t_vec)
-
-
-def euler_sample(u_fn: VelocityFn, noise: Tensor, num_steps: int, *, clip: float | None = 1.0) -> Tensor:
-    """Integrate ``dz/dt = v`` from ``t = 1`` to ``0`` with ``num_steps`` Euler steps."""
-    grid = time_grid(num_steps, device=noise.device, dtype=noise.dtype)
-    z = noise
-    for k in range(num_steps):
-        z = euler_step(u_fn, z, grid[k], grid[k + 1])
-    if clip is not None:
-        z = z.clamp(-clip, clip)
-    return z

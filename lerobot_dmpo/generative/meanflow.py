@@ -282,24 +282,3 @@ def meanflow_step(u_fn: VelocityFn, z: Tensor, t: float | Tensor, r: float | Ten
     t_vec = torch.as_tensor(t, device=z.device, dtype=z.dtype).expand(b)
     r_vec = torch.as_tensor(r, device=z.device, dtype=z.dtype).expand(b)
     return z - _bcast(t_vec - r_vec, z) * u_fn(z, t_vec, r_vec)
-
-
-def meanflow_sample(
-    u_fn: VelocityFn,
-    noise: Tensor,
-    num_steps: int = 1,
-    *,
-    clip: float | None = 1.0,
-) -> Tensor:
-    """Map noise ``(B, *S)`` to actions with ``num_steps`` MeanFlow jumps on ``t_k = 1 - k/K``.
-
-    ``num_steps = 1`` is the one-evaluation policy ``a = e - u(e, 1, 0)``. The result is clamped to
-    ``[-clip, clip]`` (the normalized action range) unless ``clip`` is None.
-    """
-    grid = time_grid(num_steps, device=noise.device, dtype=noise.dtype)
-    z = noise
-    for k in range(num_steps):
-        z = meanflow_step(u_fn, z, grid[k], grid[k + 1])
-    if clip is not None:
-        z = z.clamp(-clip, clip)
-    return z

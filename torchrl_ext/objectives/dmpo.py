@@ -1,9 +1,9 @@
 """DMPO fine-tuning loss: TorchRL's clipped PPO + a BC regulariser to the frozen pre-trained policy.
 
-``DMPOLoss`` *is* a :class:`~torchrl.objectives.ClipPPOLoss` (same ``_AcceptedKeys`` /
-``set_keys``, value estimator, reductions, validity masks, ``clip_fraction``, ``kl_approx``,
-``ESS``, ``explained_variance``, ...): the policy ratio comes from :meth:`DMPOActor.get_dist`
-evaluated on the stored noise / chain. It adds:
+``DMPOLoss`` is a :class:`~torchrl_ext.objectives.chain.ChainPPOLoss` (itself a
+:class:`~torchrl.objectives.ClipPPOLoss`: same ``_AcceptedKeys`` / ``set_keys``, value estimator,
+reductions, validity masks, ``clip_fraction``, ``kl_approx``, ``ESS``, ``explained_variance``, ...): the
+policy ratio comes from :meth:`DMPOActor.get_dist` evaluated on the stored noise / chain. It adds:
 
 * ``loss_bc = lambda_BC(n) * ||a_theta(obs, e=0) - a_ref(obs, e=0)||^2`` (summed over the chunk,
   reduced over the batch like the other ``loss_*`` terms, masks respected), where ``a_ref`` is a
@@ -25,12 +25,12 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import dispatch
 from torch import nn
-from torchrl.objectives import ClipPPOLoss
 
 from lerobot_dmpo.generative.dispersive import DISPERSIVE_VARIANTS, FeatureCapture, dispersive_loss
 from lerobot_dmpo.nn.velocity import select_blocks
 
 from ..actors import DMPOActor
+from .chain import ChainPPOLoss
 
 __all__ = ["BCSchedule", "DMPOLoss"]
 
@@ -71,12 +71,12 @@ class BCSchedule:
         return float(self.final + (self.initial - self.final) * self.rate**n)
 
 
-class DMPOLoss(ClipPPOLoss):
+class DMPOLoss(ChainPPOLoss):
     """Clipped PPO for a :class:`~torchrl_ext.actors.DMPOActor` plus BC and dispersive regularisers.
 
     Args:
         actor_network: the :class:`DMPOActor` (anything else raises).
-        critic_network: value operator (e.g. :func:`torchrl_ext.actors.make_dmpo_critic`).
+        critic_network: value operator (e.g. :func:`torchrl_ext.critics.make_dmpo_critic`).
 
     Keyword Args:
         bc_schedule: a :class:`BCSchedule` or a float (constant ``lambda_BC``). Default 0.1 constant.
@@ -102,6 +102,7 @@ class DMPOLoss(ClipPPOLoss):
     """
 
     _schedulable_buffers = frozenset({"bc_coeff", "dispersive_coeff"})
+    actor_class = DMPOActor
 
     def __init__(
         self,
@@ -117,13 +118,6 @@ class DMPOLoss(ClipPPOLoss):
         dispersive_margin: float | None = None,
         **kwargs,
     ):
-        if not isinstance(actor_network, DMPOActor):
-            raise TypeError(
-                f"DMPOLoss needs a torchrl_ext.actors.DMPOActor, got {type(actor_network).__name__}; "
-                "for a Gaussian actor use torchrl's ClipPPOLoss directly"
-            )
-        if kwargs.get("delay_actor"):
-            raise ValueError("delay_actor is not supported by DMPOLoss")
         super().__init__(actor_network, critic_network, **kwargs)
         if not isinstance(bc_schedule, BCSchedule):
             bc_schedule = BCSchedule("constant", initial=float(bc_schedule))
@@ -156,12 +150,6 @@ class DMPOLoss(ClipPPOLoss):
         coefficient scheduled up from 0 switches it on)."""
         return bool(self.dispersive_coeff > 0)
 
-    def _set_in_keys(self):
-        super()._set_in_keys()
-        actor: DMPOActor = self.actor_network
-        extra = [actor.noise_key] + ([actor.chain_key] if actor.num_steps > 1 else [])
-        self._in_keys = list(dict.fromkeys([*self._in_keys, *extra]))
-
     # -- schedule ----------------------------------------------------------------------------
     def step_schedule(self) -> float:
         """Advance ``n`` by one and set ``bc_coeff = lambda_BC(n)``; returns the new coefficient."""
@@ -178,7 +166,7 @@ class DMPOLoss(ClipPPOLoss):
     @property
     def out_keys(self):
         if self._out_keys is None:
-            self._out_keys = list(super().out_keys) + ["approx_kl", "loss_bc", "bc_coeff", "bc_mse", "loss_dispersive"]
+            self._out_keys = list(super().out_keys) + ["loss_bc", "bc_coeff", "bc_mse", "loss_dispersive"]
         return self._out_keys
 
     @out_keys.setter
@@ -186,59 +174,9 @@ class DMPOLoss(ClipPPOLoss):
         self._out_keys = values
 
     # -- forward -----------------------------------------------------------------------------
-    def _valid_mask(self, tensordict: TensorDictBase) -> torch.Tensor | None:
-        mask = None
-        for key in self._loss_mask_keys():
-            m = tensordict.get(key, None)
-            if m is not None:
-                m = m.reshape(tensordict.batch_size) if m.numel() == tensordict.batch_size.numel() else m
-                mask = m if mask is None else mask & m
-        return mask
-
-    def _check_advantage(self, tensordict: TensorDictBase) -> None:
-        for name in ("advantage", "value_target"):
-            key = getattr(self.tensor_keys, name)
-            x = tensordict.get(key, None)
-            if x is None:
-                continue
-            bad = ~torch.isfinite(x)
-            mask = self._valid_mask(tensordict)
-            if mask is not None and mask.shape == bad.shape[: mask.ndim]:
-                bad = bad & mask.reshape(*mask.shape, *([1] * (bad.ndim - mask.ndim)))
-            if bad.any():
-                raise ValueError(
-                    f"the {name} ({key!r}) contains {int(bad.sum())} NaN/inf values out of {bad.numel()}; "
-                    "check the rewards and the critic (NaN observations or exploding values) before the PPO update"
-                )
-
-    def _log_weight(self, tensordict, adv_shape):
-        log_weight, dist, kl_approx, log_is_weight = super()._log_weight(tensordict, adv_shape)
-        with torch.no_grad():
-            lw = log_weight.detach()
-            k3 = (lw.exp() - 1) - lw  # CleanRL's approx_kl: non-negative, low variance
-            mask = self._valid_mask(tensordict)
-            if mask is not None and mask.numel() == k3.numel():
-                self._approx_kl = k3.reshape(mask.shape)[mask].mean()
-            else:
-                self._approx_kl = k3.mean()
-        return log_weight, dist, kl_approx, log_is_weight
-
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if (
-            tensordict.get(self.tensor_keys.advantage, None) is None
-            and self.critic_network is not None
-            and self.advantage_norm is None  # ClipPPOLoss updates the norm when it computes the advantage
-        ):
-            tensordict = tensordict.clone(False)
-            self.value_estimator(
-                tensordict,
-                params=self._cached_critic_network_params_detached,
-                target_params=self.target_critic_network_params,
-            )
-        self._check_advantage(tensordict)
         td_out = super().forward(tensordict)
-        td_out.set("approx_kl", self._approx_kl)
         bc_loss, bc_mse, disp = self._regularisers(tensordict)
         td_out.set("loss_bc", bc_loss)
         td_out.set("bc_coeff", self.bc_coeff.detach().clone())
