@@ -81,6 +81,18 @@ def test_eval_gymnasium_robotics_fetch(fetch_ckpt, tmp_path):
 
 
 @pytest.mark.slow  # a third tiny checkpoint (~40 s on a busy 2-core machine)
+def test_diffusion_generator_trains_and_evaluates_through_the_clis(tmp_path):
+    """``lerobot-train --policy.generator=diffusion`` then ``lerobot-eval`` with DDIM-10 and DDPM-20."""
+    record_dataset("FetchPickAndPlace-v4", tmp_path / "fetch", 2, seed=0, progress=False)
+    ckpt = _train(tmp_path / "fetch", tmp_path / "train", (
+        "--policy.generator=diffusion", "--policy.diffusion_train_steps=20", "--policy.num_inference_steps=10"))
+    cfg = json.loads((ckpt / "config.json").read_text())
+    assert cfg["generator"] == "diffusion" and cfg["diffusion_sampler"] == "ddim"
+    env = ["--env.type=gymnasium_robotics", "--env.task=FetchPickAndPlace-v4", "--env.episode_length=10"]
+    _eval(ckpt, tmp_path / "eval_ddim", env)
+    _eval(ckpt, tmp_path / "eval_ddpm", [*env, "--policy.diffusion_sampler=ddpm", "--policy.num_inference_steps=20"])
+
+
 def test_eval_with_camera_images(tmp_path):
     """A policy trained on recorded images evaluates on the env's images as is (same keys and shapes)."""
     record_dataset("FetchPickAndPlace-v4", tmp_path / "fetch_px", 2, seed=0, obs_type="pixels_agent_pos",
