@@ -11,7 +11,7 @@ export WANDB_MODE ?= disabled
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-finetune bench-one-step bench-bc clean
+.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-finetune bench-one-step bench-bc bench-compare clean
 
 install: $(STAMP)
 
@@ -52,6 +52,12 @@ bench-finetune: $(STAMP)
 ## One step vs four: the controlled problem (minutes), then lerobot-train/lerobot-eval on both tasks (hours).
 bench-one-step: $(STAMP)
 	$(VENV)/bin/python examples/benchmarks/one_step_gap.py --steps 1500
+
+## DMPO beside flow matching, diffusion (DDIM/DDPM), D2PPO, DPPO, FPO and Gaussian PPO (hours on this CPU).
+COMPARE_ARGS ?= --ft-seeds 0,1
+bench-compare: $(STAMP)
+	$(VENV)/bin/python examples/benchmarks/compare.py --task FetchPickAndPlace-v4 $(COMPARE_ARGS)
+	$(VENV)/bin/python examples/benchmarks/compare.py --task PickCube-v1 --ft-env-steps 0
 
 BC_VARIANTS ?= logit_normal,mix_0.5,uniform
 bench-bc: $(STAMP)

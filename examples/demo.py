@@ -189,16 +189,11 @@ def main() -> None:
 
     t0 = time.time()
     bc_dir = out / "bc"
-    log = run([
-        "lerobot-train", "--policy.type=dmpo", "--policy.device=cpu", "--policy.push_to_hub=false",
-        f"--dataset.repo_id=local/{args.task}", f"--dataset.root={data}", f"--output_dir={bc_dir}",
-        f"--steps={args.bc_steps}", f"--batch_size={args.batch_size}", f"--save_freq={args.bc_steps}",
-        "--log_freq=100", "--num_workers=0", "--trackio.enable=false", f"--seed={args.seed}",
-    ], out / "logs" / "bc_train.log", threads)
-    from lerobot_dmpo.reporting import parse_train_log
+    from lerobot_dmpo.reporting import lerobot_train, parse_train_log
 
-    train_rows = parse_train_log(log)
-    bc_ckpt = bc_dir / "checkpoints" / "last" / "pretrained_model"
+    _, bc_ckpt = lerobot_train(data, bc_dir, steps=args.bc_steps, batch_size=args.batch_size, seed=args.seed,
+                               log=out / "logs" / "bc_train.log", threads=threads, echo=True, log_freq=100)
+    train_rows = parse_train_log((out / "logs" / "bc_train.log").read_text(errors="replace"))
     durations["BC (lerobot-train)"] = time.time() - t0
 
     evals = {}

@@ -159,6 +159,35 @@ def test_resume_from_damaged_training_state_names_the_file(tmp_path):
         run(_cfg(ckpt, out, resume=True, total_env_steps=128))
 
 
+class _Payload:
+    """Pickles to a call of ``_record_call``: loading it with weights_only=False would run code."""
+
+    def __reduce__(self):
+        return (_record_call, ("payload ran",))
+
+
+_CALLS: list[str] = []
+
+
+def _record_call(msg: str) -> str:
+    _CALLS.append(msg)
+    return msg
+
+
+def test_training_state_with_a_pickle_payload_is_refused(tmp_path):
+    ckpt = _save_tiny_checkpoint(tmp_path / "bc" / "pretrained_model")
+    out = tmp_path / "out"
+    run(_cfg(ckpt, out, num_envs=2, env_steps_per_batch=64, minibatch_size=16, num_epochs=1, eval_episodes=1,
+             total_env_steps=64))
+    state_file = out / "checkpoints" / "last" / "training_state.pt"
+    state = torch.load(state_file, weights_only=True)  # what the package writes loads safely
+    state["history"]["note"] = _Payload()
+    torch.save(state, state_file)
+    with pytest.raises(ValueError, match=r"training_state.pt holds objects other than tensors.*refused"):
+        run(_cfg(ckpt, out, resume=True, total_env_steps=128))
+    assert _CALLS == []  # the payload never ran
+
+
 def test_resume_without_checkpoint_and_missing_checkpoint_fail(tmp_path):
     with pytest.raises(FileNotFoundError, match="nothing to resume"):
         run(FinetuneConfig(task="toy_reach", output_dir=str(tmp_path / "o"), resume=True))

@@ -280,11 +280,16 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
             "torch_rng": torch.get_rng_state(), "config": dataclasses.asdict(cfg),
         }
 
+    t_run, wall_before = time.perf_counter(), float(history.get("wall_s", 0.0))
+
+    def wall() -> float:  # seconds of this run, evaluations included, summed over resumed sessions
+        return wall_before + time.perf_counter() - t_run
+
     eval_seed = held_out_seed(cfg.seed)  # disjoint from the demonstrations' and the training envs' seeds
     if state is None:
         ev = evaluate(actor, eval_env, cfg.eval_episodes, eval_seed)
         history["initial_eval"] = ev
-        log({"iteration": 0, "env_steps": 0, **ev})
+        log({"iteration": 0, "env_steps": 0, "wall_s": 0.0, **ev})
 
     summary: dict[str, Any] = {"initial_eval": history.get("initial_eval")}
     if remaining > 0:
@@ -318,6 +323,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
                 if cfg.eval_every and iteration % cfg.eval_every == 0:
                     row.update(evaluate(actor, eval_env, cfg.eval_episodes, eval_seed))
                 t_iter = time.perf_counter()
+                row["wall_s"] = history["wall_s"] = wall()
                 log(row)
                 bar.update(steps)
                 bar.set_postfix({k: f"{row[k]:.3g}" for k in ("train_return", "train_success", "eval_success",
@@ -332,7 +338,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
             bar.close()
             collector.shutdown()
     final_eval = evaluate(actor, eval_env, cfg.eval_episodes, eval_seed)
-    log({"iteration": iteration, "env_steps": env_steps, "final": True, **final_eval})
+    log({"iteration": iteration, "env_steps": env_steps, "final": True, "wall_s": wall(), **final_eval})
     history["final_eval"] = final_eval
     ckpt = save_training_checkpoint(out_dir, iteration, actor, training_state())
     plot_curve(metrics_file, out_dir / "curve.png")

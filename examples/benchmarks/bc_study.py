@@ -38,6 +38,7 @@ VARIANTS: dict[str, list[str]] = {
     "no_ema": ["--policy.use_ema=false"],
     "horizon_16": ["--policy.horizon=16", "--policy.n_action_steps=8"],
     "n_action_steps_2": ["--policy.n_action_steps=2"],
+    "n_action_steps_8": ["--policy.n_action_steps=8"],
     "n_obs_steps_2": ["--policy.n_obs_steps=2", "--policy.horizon=9"],
     "lr_1e-3": ["--policy.optimizer_lr=1e-3"],
     "wide_512x4": ["--policy.hidden_dim=512", "--policy.num_blocks=4"],
@@ -56,13 +57,8 @@ def train(args, name: str, data: Path, out: Path, steps: int, train_seed: int) -
     if not ckpt.exists():
         if run_dir.exists():
             shutil.rmtree(run_dir)
-        reporting.run_logged([
-            "lerobot-train", "--policy.type=dmpo", "--policy.device=cpu", "--policy.push_to_hub=false",
-            f"--dataset.repo_id=local/{args.task}", f"--dataset.root={data}", f"--output_dir={run_dir}",
-            f"--steps={steps}", f"--batch_size={args.batch_size}", f"--save_freq={steps}",
-            f"--log_freq={max(1, steps // 20)}", "--num_workers=0", "--trackio.enable=false", f"--seed={train_seed}",
-            *VARIANTS[name],
-        ], log, threads=1)
+        reporting.lerobot_train(data, run_dir, steps=steps, batch_size=args.batch_size, seed=train_seed, log=log,
+                                threads=1, extra_args=VARIANTS[name])
     text = log.read_text(errors="replace")
     rows = reporting.parse_train_log(text)
     return {"checkpoint": str(ckpt), "train_rows": rows, "train_wall_s": _train_seconds(text)}

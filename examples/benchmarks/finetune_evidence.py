@@ -45,7 +45,7 @@ import sys
 import time
 from pathlib import Path
 
-from lerobot_dmpo.reporting import held_out_seed, lerobot_eval, prepare_output_dir, run_logged
+from lerobot_dmpo.reporting import held_out_seed, lerobot_eval, lerobot_train, prepare_output_dir, run_logged
 
 # dmpo-finetune options found by short probes on FetchReach-v4 / FetchPickAndPlace-v4; any of them
 # can be overridden with --dmpo-arg=--name=value.
@@ -91,19 +91,18 @@ def gaussian_ppo(task: str, total_env_steps: int, *, eval_every_steps: int, eval
     hyper-parameters. Same base envs (``torchrl_ext.envs.task_env_factory``: task reward, time limit,
     ``is_success``) as ``dmpo-finetune``; one action per env step. Writes ``metrics.jsonl``."""
     import torch
-    from tensordict.nn import NormalParamExtractor, TensorDictModule
     from torch import nn
     from torchrl.collectors import Collector
     from torchrl.data import LazyTensorStorage, ReplayBuffer
     from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
     from torchrl.envs import Compose, InitTracker, ObservationNorm, RewardSum, StepCounter, TransformedEnv
-    from torchrl.envs.utils import ExplorationType
-    from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+    from torchrl.modules import MLP, ValueOperator
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
 
+    from torchrl_ext.actors import make_gaussian_actor
     from torchrl_ext.envs import make_base_env, task_env_factory
-    from torchrl_ext.ppo import evaluate
+    from torchrl_ext.ppo import PPOUpdateConfig, episode_stats, evaluate, ppo_update
 
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
@@ -127,18 +126,12 @@ def gaussian_ppo(task: str, total_env_steps: int, *, eval_every_steps: int, eval
             StepCounter(), RewardSum(), InitTracker()))
 
     env, eval_env = make_env(num_envs), make_env(1)
-    obs_dim, act_dim = loc.shape[-1], env.action_spec.shape[-1]
+    obs_dim = loc.shape[-1]
 
     def mlp(out_features: int) -> nn.Module:
         return MLP(in_features=obs_dim, out_features=out_features, num_cells=[256, 256], activation_class=nn.Tanh)
 
-    actor_net = nn.Sequential(mlp(2 * act_dim), NormalParamExtractor())
-    actor = ProbabilisticActor(
-        TensorDictModule(actor_net, in_keys=[obs_key], out_keys=["loc", "scale"]),
-        spec=env.action_spec, in_keys=["loc", "scale"], distribution_class=TanhNormal,
-        distribution_kwargs={"low": -1.0, "high": 1.0}, return_log_prob=True,
-        default_interaction_type=ExplorationType.RANDOM,
-    )
+    actor = make_gaussian_actor(obs_key, obs_dim, env.action_spec)
     critic = ValueOperator(mlp(1), in_keys=[obs_key])
     with torch.no_grad():  # initialise lazy shapes
         td = eval_env.reset()
@@ -148,7 +141,10 @@ def gaussian_ppo(task: str, total_env_steps: int, *, eval_every_steps: int, eval
                           entropy_coeff=entropy_coeff if entropy_coeff > 0 else None, critic_coeff=0.5,
                           loss_critic_type="l2", normalize_advantage=True)
     gae = GAE(gamma=gamma, lmbda=gae_lambda, value_network=critic, average_gae=False)
-    optim = torch.optim.Adam(loss_fn.parameters(), lr=lr, eps=1e-5)
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=lr, eps=1e-5)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=lr, eps=1e-5)
+    update_cfg = PPOUpdateConfig(num_epochs=num_epochs, minibatch_size=min(minibatch_size, frames_per_batch),
+                                 target_kl=None, max_grad_norm=max_grad_norm)
 
     frames = max(num_envs, frames_per_batch // num_envs * num_envs)
     budget = max(frames, total_env_steps - env_steps)
@@ -173,25 +169,8 @@ def gaussian_ppo(task: str, total_env_steps: int, *, eval_every_steps: int, eval
         env_steps += int(data.numel())
         with torch.no_grad():
             gae(data)
-        buffer.empty()
-        buffer.extend(data.reshape(-1))
-        stats: dict[str, list[float]] = {}
-        for _ in range(num_epochs):
-            for _ in range(frames // buffer._batch_size):
-                o = loss_fn(buffer.sample())
-                loss = o["loss_objective"] + o["loss_critic"] + (o["loss_entropy"] if "loss_entropy" in o.keys() else 0)
-                optim.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(loss_fn.parameters(), max_grad_norm)
-                optim.step()
-                for k in ("kl_approx", "clip_fraction", "explained_variance", "loss_critic"):
-                    if k in o.keys():
-                        stats.setdefault(k, []).append(float(o[k].detach().mean()))
-        done = data["next", "done"].squeeze(-1)
-        row = {"iteration": it, "env_steps": env_steps, **{k: sum(v) / len(v) for k, v in stats.items()}}
-        if done.any():
-            row["train_success"] = float(data["next", "is_success"].squeeze(-1)[done].float().mean())
-            row["train_return"] = float(data["next", "episode_reward"].squeeze(-1)[done].mean())
+        row = {"iteration": it, "env_steps": env_steps,
+               **ppo_update(loss_fn, data, buffer, actor_opt, critic_opt, update_cfg), **episode_stats(data)}
         last = env_steps >= total_env_steps
         if env_steps >= next_eval or last:
             row.update(evaluate(actor, eval_env, eval_episodes, eval_seed))
@@ -343,14 +322,9 @@ def main(argv: list[str] | None = None) -> dict:
 
     # 2. BC with lerobot-train
     bc_dir = out / "bc"
-    times["bc_train"] = run_logged([
-        "lerobot-train", "--policy.type=dmpo", "--policy.device=cpu", "--policy.push_to_hub=false",
-        f"--dataset.repo_id=local/{data.name}", f"--dataset.root={data}", f"--output_dir={bc_dir}",
-        f"--steps={args.bc_steps}", f"--batch_size={args.bc_batch_size}", f"--save_freq={args.bc_steps}",
-        f"--log_freq={max(1, args.bc_steps // 10)}", "--num_workers=0", "--env_eval_freq=0",
-        "--trackio.enable=false", f"--seed={args.seed}",
-    ], out / "logs" / "bc_train.log", threads=args.threads)
-    bc_ckpt = bc_dir / "checkpoints" / "last" / "pretrained_model"
+    times["bc_train"], bc_ckpt = lerobot_train(data, bc_dir, steps=args.bc_steps, batch_size=args.bc_batch_size,
+                                               seed=args.seed, log=out / "logs" / "bc_train.log",
+                                               threads=args.threads, log_freq=max(1, args.bc_steps // 10))
 
     # 3. BC evaluated by lerobot-eval
     bc_lerobot = lerobot_eval(bc_ckpt, suite=spec.suite, task=args.task, n_episodes=args.eval_episodes,
