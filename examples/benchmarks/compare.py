@@ -165,6 +165,13 @@ def _gaussian(args, run_dir: Path, seed: int) -> None:
     (run_dir / "done.json").write_text(json.dumps(res, default=str))
 
 
+def _train_fps(runs: list[dict]) -> float | None:
+    """Mean env steps per second of the iterations that trained the actor (``dmpo-finetune``'s ``fps``)."""
+    rows = [row for r in runs for row in r["rows"] if "fps" in row]
+    vals = [row["fps"] for row in rows if row.get("actor_trained")] or [row["fps"] for row in rows]
+    return statistics.mean(vals) if vals else None
+
+
 def _score(row: dict) -> float | None:
     return row.get("eval_sampled_success", row.get("eval_success"))
 
@@ -189,7 +196,8 @@ def write(out: Path, args, bc: dict, ft: dict) -> None:
                   "evaluation (training seed s: env seeds held_out_seed(s) = s + 1,000,000 onwards; the training "
                   "envs use seeds s, s + 1, ...), the score `lerobot-eval` gives (e ~ N(0, I), no exploration noise; "
                   "Gaussian: its mean action). Pooled over seeds.", "",
-                  "| method | before | after | 95% CI (after) | env steps | wall (s) | env steps / s |",
+                  "| method | before | after | 95% CI (after) | env steps | wall (s), evaluations included | "
+                  "env steps / s while training |",
                   "|---|---:|---:|---|---:|---:|---:|"]
         for label, runs in ft.items():
             n = args.ft_eval_episodes
@@ -199,14 +207,16 @@ def write(out: Path, args, bc: dict, ft: dict) -> None:
             lo, hi = reporting.wilson_interval(succ, n * len(runs))
             wall = statistics.mean(row.get("wall_s", float("nan")) for row in last_rows)
             steps = statistics.mean(row["env_steps"] for row in last_rows)
+            fps = _train_fps(runs)
             lines.append(f"| {label} | {statistics.mean(first):.0%} | {succ / (n * len(runs)):.0%} | "
-                         f"[{lo:.0%}, {hi:.0%}] | {steps:.0f} | {wall:.0f} | {steps / wall:.0f} |")
-        if "DMPO" in ft and "DPPO" in ft:
-            rate = {k: statistics.mean([r["rows"][-1]["env_steps"] / r["rows"][-1]["wall_s"] for r in ft[k]])
-                    for k in ("DMPO", "DPPO")}
-            lines += ["", f"Wall-clock per env step during fine-tuning (evaluations included), same machine, same run "
-                      f"of this script: DMPO {1000 / rate['DMPO']:.2f} ms, DPPO (10 DDIM steps) "
-                      f"{1000 / rate['DPPO']:.2f} ms: DMPO is **{rate['DMPO'] / rate['DPPO']:.1f}x** faster."]
+                         f"[{lo:.0%}, {hi:.0%}] | {steps:.0f} | {wall:.0f} | "
+                         f"{f'{fps:.0f}' if fps else '-'} |")
+        rate = {k: _train_fps(ft[k]) for k in ("DMPO", "DPPO") if k in ft}
+        if len(rate) == 2 and None not in rate.values():
+            lines += ["", "Wall-clock per env step while fine-tuning (collection + PPO update, evaluations excluded; "
+                      f"mean over iterations and seeds, same machine, same run of this script): DMPO "
+                      f"{1000 / rate['DMPO']:.2f} ms, DPPO (10 DDIM steps) {1000 / rate['DPPO']:.2f} ms: DMPO is "
+                      f"**{rate['DMPO'] / rate['DPPO']:.1f}x** faster per env step."]
     (out / "results.md").write_text("\n".join(lines) + "\n")
     (out / "results.json").write_text(json.dumps({"bc": bc, "ft": ft}, indent=1, default=str))
     print("\n".join(lines))
