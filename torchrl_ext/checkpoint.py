@@ -116,7 +116,14 @@ def save_training_checkpoint(out_dir: Path, iteration: int, actor, training_stat
     tmp = ckpt_root / f".tmp_{iteration:06d}"
     if tmp.exists():
         shutil.rmtree(tmp)
-    save_lerobot_checkpoint(actor, tmp / "pretrained_model")
+    if hasattr(actor, "prepare_for_saving"):  # a checkpoint actor: a LeRobot checkpoint
+        save_lerobot_checkpoint(actor, tmp / "pretrained_model")
+    else:  # TorchRL's Gaussian baseline: its weights only (it is not a LeRobot policy)
+        from safetensors.torch import save_file
+
+        (tmp / "policy").mkdir(parents=True)
+        save_file({k: v.detach().contiguous() for k, v in actor.state_dict().items()},
+                  str(tmp / "policy" / "model.safetensors"))
     torch.save(training_state, tmp / "training_state.pt")
     if final.exists():
         shutil.rmtree(final)

@@ -408,6 +408,41 @@ def make_dmpo_env(
     return env
 
 
+def make_gaussian_envs(
+    task: str, *, num_envs: int, seed: int, norm_steps: int = 1024, max_episode_steps: int | None = None,
+    parallel: bool = False, device: str = "cpu", obs_norm: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> tuple[EnvBase, EnvBase, dict[str, Any]]:
+    """Training and evaluation envs for TorchRL's Gaussian PPO from scratch (no checkpoint): the task's
+    state observation standardised with TorchRL's ``ObservationNorm`` from ``norm_steps`` random-action
+    steps (env seeds from ``seed + 2,000,000``; they count in the budget), one action per env step.
+
+    ``obs_norm=(loc, scale)`` reuses known statistics (a resumed run). Returns ``(env, eval_env, info)``
+    with ``info = {"obs_key", "loc", "scale", "probe_steps"}``.
+    """
+    from torchrl.envs import Compose, InitTracker, ObservationNorm, RewardSum, StepCounter, TransformedEnv
+
+    obs_key = "observation.state"
+    env_fn = task_env_factory(task, max_episode_steps=max_episode_steps, device=device)
+    probe_steps = 0
+    if obs_norm is None:
+        probe = make_base_env(env_fn, num_envs)
+        probe.set_seed(seed + 2_000_000)
+        ro = probe.rollout(max(1, norm_steps // num_envs), break_when_any_done=False)  # random actions
+        probe.close()
+        obs = ro[obs_key].reshape(-1, ro[obs_key].shape[-1])
+        obs_norm = (obs.mean(0), obs.std(0).clamp_min(1e-2))
+        probe_steps = int(obs.shape[0])
+    loc, scale = obs_norm
+
+    def make(n: int, par: bool) -> TransformedEnv:
+        return TransformedEnv(make_base_env(env_fn, n, parallel=par), Compose(
+            ObservationNorm(loc=loc.clone(), scale=scale.clone(), in_keys=[obs_key], standard_normal=True),
+            StepCounter(), RewardSum(), InitTracker()))
+
+    info = {"obs_key": obs_key, "loc": loc, "scale": scale, "probe_steps": probe_steps}
+    return make(num_envs, parallel), make(1, False), info
+
+
 def executed_env_steps(data: TensorDictBase) -> int:
     """Env steps a batch of collected (chunk) steps really executed: a chunk cut short by the end of an
     episode counts the steps it ran, not ``n_action_steps`` (from ``elapsed_steps``, which

@@ -9,7 +9,10 @@
 refused with both names): ``dmpo`` (:class:`~torchrl_ext.actors.DMPOActor` +
 :class:`~torchrl_ext.objectives.DMPOLoss`: clipped PPO + BC to the frozen BC policy + optional
 dispersive term), ``dppo`` (:class:`~torchrl_ext.actors.DPPOActor` + :class:`~torchrl_ext.objectives.DPPOLoss`)
-or ``fpo`` (:class:`~torchrl_ext.actors.FPOActor` + :class:`~torchrl_ext.objectives.FPOLoss`).
+or ``fpo`` (:class:`~torchrl_ext.actors.FPOActor` + :class:`~torchrl_ext.objectives.FPOLoss`);
+``gaussian`` is TorchRL's own PPO baseline from scratch (``ProbabilisticActor`` + ``TanhNormal`` MLP,
+``ClipPPOLoss``, observations standardised from random-action steps, one action per env step; no
+checkpoint in, its weights as ``policy/model.safetensors`` out: not a LeRobot policy).
 Collector (TorchRL) -> GAE -> :func:`torchrl_ext.ppo.ppo_update` (separate Adam optimisers for actor
 and critic, grad clipping, critic warm-up: the first ``critic_warmup_iters`` iterations train the
 critic only, target-KL early stopping of the PPO epochs) -> periodic held-out evaluation.
@@ -48,7 +51,7 @@ import torch
 
 __all__ = ["ALGOS", "FinetuneConfig", "main", "run"]
 
-ALGOS = ("dmpo", "dppo", "fpo")
+ALGOS = ("dmpo", "dppo", "fpo", "gaussian")
 
 
 @dataclass
@@ -56,7 +59,7 @@ class FinetuneConfig:
     """Options of ``dmpo-finetune`` (``--name=value`` on the command line)."""
 
     checkpoint: str = ""  # BC checkpoint: a pretrained_model/ folder or a Hub repo id
-    algo: str = "dmpo"  # dmpo | dppo (diffusion checkpoints) | fpo (flow_matching checkpoints)
+    algo: str = "dmpo"  # dmpo | dppo (diffusion checkpoints) | fpo (flow_matching checkpoints) | gaussian (no checkpoint)
     task: str = ""  # registry task (lerobot_dmpo.envs.tasks: PickCube-v1, FetchPickAndPlace-v4, ...) or "toy_reach"
     output_dir: str = "outputs/dmpo_finetune"
     resume: bool = False
@@ -75,6 +78,7 @@ class FinetuneConfig:
     dppo_min_std: float = 0.1  # dppo: std of every denoising transition is max(its own std, this)
     fpo_num_draws: int = 8  # fpo: (tau, eps) draws per action for the CFM-loss ratio
     fpo_ratio_mode: str = "mean"  # fpo: mean | per_draw
+    gaussian_norm_steps: int = 1024  # gaussian: random-action steps for the observation normalisation
 
     # PPO
     total_env_steps: int = 100_000
@@ -164,7 +168,34 @@ def _truncate_metrics(metrics_file: Path, iteration: int) -> None:
     os.replace(tmp, metrics_file)
 
 
-def _build(cfg: FinetuneConfig, checkpoint: str, init_from_ema: bool):
+def _build_gaussian(cfg: FinetuneConfig, obs_norm):
+    from torchrl.modules import MLP, ValueOperator
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+
+    from .actors import make_gaussian_actor
+    from .envs import make_gaussian_envs
+
+    env, eval_env, info = make_gaussian_envs(cfg.task, num_envs=cfg.num_envs, seed=cfg.seed,
+                                             norm_steps=cfg.gaussian_norm_steps, parallel=cfg.parallel,
+                                             max_episode_steps=cfg.max_episode_steps, device=cfg.device,
+                                             obs_norm=obs_norm)
+    obs_key, obs_dim = info["obs_key"], int(info["loc"].shape[-1])
+    actor = make_gaussian_actor(obs_key, obs_dim, env.action_spec)
+    critic = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=[256, 256],
+                               activation_class=torch.nn.Tanh), in_keys=[obs_key])
+    loss = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_bonus=cfg.entropy_coeff > 0,
+                       entropy_coeff=cfg.entropy_coeff if cfg.entropy_coeff > 0 else None, critic_coeff=1.0,
+                       loss_critic_type=cfg.loss_critic_type, normalize_advantage=cfg.normalize_advantage)
+    gae = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr, eps=1e-5)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr, eps=1e-5)
+    return actor, critic, env, eval_env, loss, gae, actor_opt, critic_opt, info
+
+
+def _build(cfg: FinetuneConfig, checkpoint: str | None, init_from_ema: bool, obs_norm=None):
+    if cfg.algo == "gaussian":
+        return _build_gaussian(cfg, obs_norm)
     from torchrl.objectives.value import GAE
 
     from .actors import DMPOActor, DPPOActor, FPOActor
@@ -206,7 +237,7 @@ def _build(cfg: FinetuneConfig, checkpoint: str, init_from_ema: bool):
     critic_params = [p for p in critic.parameters() if p.requires_grad]
     actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr)
     critic_opt = torch.optim.Adam(critic_params, lr=cfg.critic_lr)
-    return actor, critic, env, eval_env, loss, gae, actor_opt, critic_opt
+    return actor, critic, env, eval_env, loss, gae, actor_opt, critic_opt, {}
 
 
 def run(cfg: FinetuneConfig) -> dict[str, Any]:
@@ -230,9 +261,11 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
         if not last.exists():
             raise FileNotFoundError(f"--resume=true but {last} does not exist; nothing to resume in {out_dir}")
         state = load_training_state(last / "training_state.pt")
-        checkpoint = str(last / "pretrained_model")
+        checkpoint = None if cfg.algo == "gaussian" else str(last / "pretrained_model")
     else:
-        if not cfg.checkpoint:
+        if cfg.algo == "gaussian" and cfg.checkpoint:
+            raise ValueError("--algo=gaussian trains TorchRL's Gaussian policy from scratch; drop --checkpoint")
+        if not cfg.checkpoint and cfg.algo != "gaussian":
             raise ValueError("--checkpoint is required (a dmpo pretrained_model/ folder or Hub id)")
         if not cfg.task:
             from lerobot_dmpo.envs.tasks import list_tasks
@@ -247,8 +280,10 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
 
-    actor, critic, env, eval_env, loss, gae, actor_opt, critic_opt = _build(cfg, checkpoint, init_from_ema=state is None)
-    iteration, env_steps, history = 0, 0, {}
+    obs_norm = (state["obs_loc"], state["obs_scale"]) if state is not None and "obs_loc" in state else None
+    actor, critic, env, eval_env, loss, gae, actor_opt, critic_opt, extra = _build(
+        cfg, checkpoint, init_from_ema=state is None, obs_norm=obs_norm)
+    iteration, env_steps, history = 0, int(extra.get("probe_steps", 0)), {}
     if state is not None:
         loss.load_state_dict(state["loss"])  # actor + critic weights, frozen reference, BC schedule
         actor_opt.load_state_dict(state["actor_opt"])
@@ -259,7 +294,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     else:
         (out_dir / "finetune_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
 
-    n_exec = actor.n_action_steps
+    n_exec = getattr(actor, "n_action_steps", 1)  # env steps per decision (1 for the Gaussian baseline)
     frames_per_batch = max(cfg.num_envs, (cfg.env_steps_per_batch // n_exec) // cfg.num_envs * cfg.num_envs)
     minibatch = min(cfg.minibatch_size, frames_per_batch)
     update_cfg = PPOUpdateConfig(num_epochs=cfg.num_epochs, minibatch_size=minibatch, target_kl=cfg.target_kl,
@@ -278,6 +313,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
             "loss": loss.state_dict(), "actor_opt": actor_opt.state_dict(), "critic_opt": critic_opt.state_dict(),
             "iteration": iteration, "env_steps": env_steps, "history": history,
             "torch_rng": torch.get_rng_state(), "config": dataclasses.asdict(cfg),
+            **({"obs_loc": extra["loc"], "obs_scale": extra["scale"]} if "loc" in extra else {}),
         }
 
     t_run, wall_before = time.perf_counter(), float(history.get("wall_s", 0.0))
@@ -345,8 +381,9 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     eval_env.close()
     if not env.is_closed:
         env.close()
+    policy_dir = "policy" if cfg.algo == "gaussian" else "pretrained_model"
     summary.update({"final_eval": final_eval, "iteration": iteration, "env_steps": env_steps,
-                    "checkpoint": str(ckpt / "pretrained_model")})
+                    "checkpoint": str(ckpt / policy_dir)})
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 

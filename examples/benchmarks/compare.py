@@ -161,7 +161,7 @@ def _gaussian(args, run_dir: Path, seed: int) -> None:
 
     eval_every = args.ft_eval_every * 2048  # dmpo-finetune evaluates every ft_eval_every batches of 2048 steps
     res = gaussian_ppo(args.task, args.ft_env_steps, eval_every_steps=eval_every, eval_episodes=args.ft_eval_episodes,
-                       eval_seed=reporting.held_out_seed(seed), seed=seed, out=run_dir, threads=1)
+                       seed=seed, out=run_dir, threads=1)
     (run_dir / "done.json").write_text(json.dumps(res, default=str))
 
 

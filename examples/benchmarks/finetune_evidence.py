@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -82,113 +81,27 @@ def read_jsonl(path: Path) -> list[dict]:
 
 
 # ----------------------------------------------------------------------------- Gaussian PPO baseline
-def gaussian_ppo(task: str, total_env_steps: int, *, eval_every_steps: int, eval_episodes: int, eval_seed: int,
-                 seed: int, out: Path, threads: int, num_envs: int = 16, frames_per_batch: int = 2048,
+def gaussian_ppo(task: str, total_env_steps: int, *, eval_every_steps: int, eval_episodes: int, seed: int,
+                 out: Path, threads: int, num_envs: int = 16, frames_per_batch: int = 2048,
                  num_epochs: int = 10, minibatch_size: int = 64, lr: float = 3e-4, gamma: float = 0.99,
                  gae_lambda: float = 0.95, clip_epsilon: float = 0.2, entropy_coeff: float = 0.0,
                  max_grad_norm: float = 0.5, norm_steps: int = 1024) -> dict:
-    """TorchRL's stock PPO (``ClipPPOLoss``, TanhNormal MLP actor, MLP critic) from scratch, CleanRL-style
-    hyper-parameters. Same base envs (``torchrl_ext.envs.task_env_factory``: task reward, time limit,
-    ``is_success``) as ``dmpo-finetune``; one action per env step. Writes ``metrics.jsonl``."""
-    import torch
-    from torch import nn
-    from torchrl.collectors import Collector
-    from torchrl.data import LazyTensorStorage, ReplayBuffer
-    from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
-    from torchrl.envs import Compose, InitTracker, ObservationNorm, RewardSum, StepCounter, TransformedEnv
-    from torchrl.modules import MLP, ValueOperator
-    from torchrl.objectives import ClipPPOLoss
-    from torchrl.objectives.value import GAE
+    """TorchRL's stock PPO from scratch (``dmpo-finetune --algo=gaussian``: ``ClipPPOLoss``, TanhNormal MLP
+    actor, MLP critic) with CleanRL-style hyper-parameters, on the same base envs as ``dmpo-finetune``
+    (task reward, time limit, ``is_success``), one action per env step, evaluated on the same held-out
+    seeds (``held_out_seed(seed)``). Writes ``metrics.jsonl`` under ``out``."""
+    from torchrl_ext.finetune import FinetuneConfig, run
 
-    from torchrl_ext.actors import make_gaussian_actor
-    from torchrl_ext.envs import make_base_env, task_env_factory
-    from torchrl_ext.ppo import PPOUpdateConfig, episode_stats, evaluate, ppo_update
-
-    torch.set_num_threads(threads)
-    torch.manual_seed(seed)
-    out.mkdir(parents=True, exist_ok=True)
-    obs_key = "observation.state"
-    env_fn = task_env_factory(task)
     t_start = time.perf_counter()
-
-    # Observation normalisation from random-action steps (counted in the budget).
-    probe = make_base_env(env_fn, num_envs)
-    probe.set_seed(seed + 2_000_000)
-    ro = probe.rollout(max(1, norm_steps // num_envs), break_when_any_done=False)  # random actions
-    probe.close()
-    obs = ro[obs_key].reshape(-1, ro[obs_key].shape[-1])
-    loc, scale = obs.mean(0), obs.std(0).clamp_min(1e-2)
-    env_steps = int(obs.shape[0])
-
-    def make_env(n: int) -> TransformedEnv:
-        return TransformedEnv(make_base_env(env_fn, n), Compose(
-            ObservationNorm(loc=loc.clone(), scale=scale.clone(), in_keys=[obs_key], standard_normal=True),
-            StepCounter(), RewardSum(), InitTracker()))
-
-    env, eval_env = make_env(num_envs), make_env(1)
-    obs_dim = loc.shape[-1]
-
-    def mlp(out_features: int) -> nn.Module:
-        return MLP(in_features=obs_dim, out_features=out_features, num_cells=[256, 256], activation_class=nn.Tanh)
-
-    actor = make_gaussian_actor(obs_key, obs_dim, env.action_spec)
-    critic = ValueOperator(mlp(1), in_keys=[obs_key])
-    with torch.no_grad():  # initialise lazy shapes
-        td = eval_env.reset()
-        actor(td)
-        critic(td)
-    loss_fn = ClipPPOLoss(actor, critic, clip_epsilon=clip_epsilon, entropy_bonus=entropy_coeff > 0,
-                          entropy_coeff=entropy_coeff if entropy_coeff > 0 else None, critic_coeff=0.5,
-                          loss_critic_type="l2", normalize_advantage=True)
-    gae = GAE(gamma=gamma, lmbda=gae_lambda, value_network=critic, average_gae=False)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=lr, eps=1e-5)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=lr, eps=1e-5)
-    update_cfg = PPOUpdateConfig(num_epochs=num_epochs, minibatch_size=min(minibatch_size, frames_per_batch),
-                                 target_kl=None, max_grad_norm=max_grad_norm)
-
-    frames = max(num_envs, frames_per_batch // num_envs * num_envs)
-    budget = max(frames, total_env_steps - env_steps)
-    env.set_seed(seed)
-    collector = Collector(env, actor, frames_per_batch=frames, total_frames=math.ceil(budget / frames) * frames)
-    buffer = ReplayBuffer(storage=LazyTensorStorage(frames), sampler=SamplerWithoutReplacement(),
-                          batch_size=min(minibatch_size, frames))
-    metrics = out / "metrics.jsonl"
-    metrics.write_text("")
-
-    def log(row: dict) -> None:
-        with open(metrics, "a") as f:
-            f.write(json.dumps(row) + "\n")
-
-    row0 = {"iteration": 0, "env_steps": env_steps, **evaluate(actor, eval_env, eval_episodes, eval_seed),
-            "wall_s": time.perf_counter() - t_start}
-    log(row0)
-    next_eval = env_steps + eval_every_steps
-    it = 0
-    for data in collector:
-        it += 1
-        env_steps += int(data.numel())
-        with torch.no_grad():
-            gae(data)
-        row = {"iteration": it, "env_steps": env_steps,
-               **ppo_update(loss_fn, data, buffer, actor_opt, critic_opt, update_cfg), **episode_stats(data)}
-        last = env_steps >= total_env_steps
-        if env_steps >= next_eval or last:
-            row.update(evaluate(actor, eval_env, eval_episodes, eval_seed))
-            next_eval += eval_every_steps
-        row["wall_s"] = time.perf_counter() - t_start
-        log(row)
-        print(f"  gaussian-ppo it {it} steps {env_steps} train_success {row.get('train_success', float('nan')):.2f}"
-              + (f" eval_success {row['eval_success']:.2f}" if "eval_success" in row else ""), flush=True)
-        if last:
-            break
-    collector.shutdown()
-    final = {k: row[k] for k in ("eval_success", "eval_return", "eval_decisions")}  # the last row's evaluation
-    torch.save({"actor": actor.state_dict(), "critic": critic.state_dict(), "obs_loc": loc, "obs_scale": scale},
-               out / "gaussian_ppo.pt")
-    for e in (env, eval_env):
-        if not e.is_closed:
-            e.close()
-    return {"final_eval": final, "env_steps": env_steps, "seconds": time.perf_counter() - t_start,
+    summary = run(FinetuneConfig(
+        algo="gaussian", task=task, output_dir=str(out), seed=seed, torch_threads=threads, num_envs=num_envs,
+        total_env_steps=total_env_steps, env_steps_per_batch=frames_per_batch, num_epochs=num_epochs,
+        minibatch_size=minibatch_size, actor_lr=lr, critic_lr=lr, gamma=gamma, gae_lambda=gae_lambda,
+        clip_epsilon=clip_epsilon, entropy_coeff=entropy_coeff, target_kl=None, max_grad_norm=max_grad_norm,
+        critic_warmup_iters=0, eval_every=max(1, eval_every_steps // frames_per_batch), eval_episodes=eval_episodes,
+        save_every=0, progress=False, gaussian_norm_steps=norm_steps))
+    final = summary["final_eval"]
+    return {"final_eval": final, "env_steps": summary["env_steps"], "seconds": time.perf_counter() - t_start,
             "successes": round(final["eval_success"] * eval_episodes)}
 
 
@@ -369,7 +282,7 @@ def main(argv: list[str] | None = None) -> dict:
     if not args.skip_gaussian:
         print("$ Gaussian PPO from scratch (in process)", flush=True)
         g = gaussian_ppo(args.task, args.ppo_env_steps, eval_every_steps=args.eval_every_steps, eval_episodes=n,
-                         eval_seed=eval_seed, seed=args.seed, out=out / "gaussian_ppo", threads=args.threads)
+                         seed=args.seed, out=out / "gaussian_ppo", threads=args.threads)
         gauss = {**rate_with_ci(g["successes"], n), "env_steps": g["env_steps"], "seconds": g["seconds"]}
         times["gaussian_ppo"] = g["seconds"]
         gauss_rows = read_jsonl(out / "gaussian_ppo" / "metrics.jsonl")
