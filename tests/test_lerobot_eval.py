@@ -10,7 +10,6 @@ import copy
 import json
 import subprocess
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -105,6 +104,17 @@ def test_eval_with_camera_images(tmp_path):
         "--env.type=gymnasium_robotics", "--env.task=FetchPickAndPlace-v4", "--env.obs_type=pixels_agent_pos",
         "--env.image_size=32", "--env.episode_length=15",
     ])
+    # another image size passes LeRobot's own checkpoint check (it compares channels only) and is stopped by
+    # the checkpoint's input-check step on the first observation, with the flag to change
+    proc = subprocess.run([
+        str(VENV_BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--env.type=gymnasium_robotics",
+        "--env.task=FetchPickAndPlace-v4", "--env.obs_type=pixels_agent_pos", "--env.image_size=48",
+        "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={tmp_path / 'eval48'}",
+    ], env=TEST_ENV, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert "FeatureMismatchError" in proc.stderr, proc.stderr[-3000:]
+    assert "`observation.images.front`: the policy expects shape (3, 32, 32), the env gives (3, 48, 48)" in proc.stderr
+    assert "--env.image_size=32" in proc.stderr
 
 
 def test_mismatched_policy_fails_early_with_a_clear_error(fetch_ckpt, tmp_path):
@@ -114,10 +124,9 @@ def test_mismatched_policy_fails_early_with_a_clear_error(fetch_ckpt, tmp_path):
     proc = subprocess.run(cmd, env=TEST_ENV, capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0
     err = proc.stderr
-    assert "FeatureMismatchError" in err, err[-3000:]
-    assert "`observation.state`: the policy expects shape (28,), the env gives (42,)" in err
-    assert "--env.type=gymnasium_robotics --env.task=FetchPickAndPlace-v4" in err  # where it would fit
-    assert "size mismatch" not in err  # failed before loading weights into a wrong-shaped model
+    # LeRobot 0.7's own checkpoint check (keys, vector shapes, action size) stops it before the policy loads
+    assert "observation.state" in err and "(28,)" in err and "(42,)" in err, err[-3000:]
+    assert "size mismatch" not in err and "must match the size" not in err  # not a crash deep inside
 
 
 # ---------------------------------------------------------------------------------------------
@@ -169,23 +178,26 @@ def test_feature_check_messages(fetch_policy_cfg):
         env.check_policy_features(_with_inputs(fetch_policy_cfg, action=(7,)))
 
 
-def test_feature_check_runs_inside_lerobots_own_calls(fetch_policy_cfg):
-    """No explicit call needed: LeRobot's make_env / make_env_pre_post_processors trigger it."""
-    from lerobot.envs.factory import make_env, make_env_pre_post_processors
+def test_input_check_is_a_processor_step_of_the_checkpoint(fetch_ckpt):
+    """The check travels with the checkpoint's preprocessor (no call-stack lookup): it stops a wrong
+    observation before the normaliser, whatever env or caller feeds it."""
+    import torch
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
 
-    env_cfg = ManiSkillEnvConfig(task="PickCube-v1")
+    cfg = PreTrainedConfig.from_pretrained(fetch_ckpt)
+    pre, _ = make_pre_post_processors(cfg, pretrained_path=str(fetch_ckpt))
+    assert any(type(s).__name__ == "DMPOInputCheckStep" for s in pre.steps)
+    pre({"observation.state": torch.zeros(28)})  # the policy's own layout: fine
+    with pytest.raises(FeatureMismatchError, match=r"`observation.state`: the policy expects shape \(28,\), the env "
+                                                   r"gives \(42,\).*FetchPickAndPlace-v4"):
+        pre({"observation.state": torch.zeros(42)})
+    with pytest.raises(FeatureMismatchError, match=r"`observation.state`.*does not have it.*provides "
+                                                   r"\['observation.environment_state'\]"):
+        pre({"observation.environment_state": torch.zeros(28)})
+    # the env configs' own check (for any policy, before an env is built) still works on request
     with pytest.raises(FeatureMismatchError, match=r"\(28,\).*\(42,\)"):
-        make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=fetch_policy_cfg)
-
-    def eval_like(cfg):  # what lerobot-eval does first: make_env(cfg.env, ...)
-        return make_env(cfg.env, n_envs=1)
-
-    with pytest.raises(FeatureMismatchError, match="observation.state"):
-        eval_like(SimpleNamespace(env=env_cfg, policy=fetch_policy_cfg, rename_map={}))
-
-    ok = GymRoboticsEnvConfig(task="FetchPickAndPlace-v4")
-    pre, post = make_env_pre_post_processors(env_cfg=ok, policy_cfg=fetch_policy_cfg)
-    assert len(pre.steps) == 0 and len(post.steps) == 0
+        ManiSkillEnvConfig(task="PickCube-v1").check_policy_features(cfg)
 
 
 def test_env_config_contract():

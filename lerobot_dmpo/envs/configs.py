@@ -10,20 +10,18 @@ Observation keys are the ones ``dmpo-record`` writes: the env's ``agent_pos`` be
 ``preprocess_observation``), so a policy trained on recorded data evaluates as is, provided the
 env is built like the data was recorded (same ``--env.obs_type`` and ``--env.image_size``).
 
-Feature check: LeRobot only compares camera *names* between a policy and an env. These configs
-compare every input and output feature (key and shape) against the policy being evaluated and raise
-a :class:`FeatureMismatchError` that names the key, both shapes and the flag to change, before any
-env is built or weight is loaded. There is no LeRobot hook that hands the policy to an env config,
-so :meth:`TaskEnvConfig.create_envs` and :meth:`TaskEnvConfig.get_env_processors` look for the
-pipeline that owns this env config on the call stack (``lerobot-eval``'s and ``lerobot-train``'s
-``cfg`` whose ``cfg.env`` *is* this object, or ``make_env_pre_post_processors(env_cfg, policy_cfg)``);
-other callers can run :meth:`TaskEnvConfig.check_policy_features` themselves.
+Feature check: LeRobot only compares camera *names* between a policy and an env. A ``dmpo``
+checkpoint's preprocessor starts with :class:`~lerobot_dmpo.processor_dmpo.DMPOInputCheckStep`, which
+refuses an observation that lacks a policy input or has another shape, with a
+:class:`FeatureMismatchError` that names the key, both shapes and the flag to change, on the first
+observation (any env, any caller of the preprocessor). For any policy, before an env is built,
+:meth:`TaskEnvConfig.check_policy_features` compares every input and output feature (action size
+included) with what this env provides, with hints that know the env's flags.
 """
 
 from __future__ import annotations
 
 import logging
-import sys
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -33,14 +31,11 @@ from lerobot.envs.utils import env_to_policy_features
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
+from ..processor_dmpo import FeatureMismatchError
 from .tasks import OBS_TYPES, TASKS, TaskSpec, get_task, gym_id, list_tasks, register_gym_ids
 
 logger = logging.getLogger(__name__)
 register_gym_ids()
-
-
-class FeatureMismatchError(ValueError):
-    """A policy's input/output features do not match what the environment provides."""
 
 
 @dataclass
@@ -147,7 +142,6 @@ class TaskEnvConfig(EnvConfig):
         ``gym.make("lerobot_dmpo/<task>", **gym_kwargs)`` (registered when :mod:`lerobot_dmpo` is imported,
         also inside LeRobot's env worker processes) and runs them in a ``LocalVectorEnv`` (no autoreset: a
         finished sub-env stays finished until the next reset)."""
-        self._check_owning_policy()
         return {
             "type": "gym",
             "task": self.task,
@@ -160,8 +154,7 @@ class TaskEnvConfig(EnvConfig):
         }
 
     def get_env_processors(self):
-        """Identity pipelines (the envs already speak LeRobot's conventions), after the feature check."""
-        self._check_owning_policy()
+        """Identity pipelines (the envs already speak LeRobot's conventions)."""
         return PolicyProcessorPipeline(steps=[]), PolicyProcessorPipeline(steps=[])
 
     # ------------------------------------------------------------------ policy / env feature check
@@ -226,11 +219,6 @@ class TaskEnvConfig(EnvConfig):
                 f"{_fitting_tasks(policy_cfg)}, or retrain it on data recorded from {spec.name} "
                 f"(dmpo-record --task {spec.name}).")
 
-    def _check_owning_policy(self) -> None:
-        policy_cfg, rename_map = _find_owning_pipeline(self)
-        if policy_cfg is not None:
-            self.check_policy_features(policy_cfg, rename_map)
-
 
 def _fitting_tasks(policy_cfg: PreTrainedConfig) -> str:
     """`` (tasks whose state/action sizes fit: ...)`` for an error message, or ``""``."""
@@ -247,36 +235,6 @@ def _fitting_tasks(policy_cfg: PreTrainedConfig) -> str:
         return ""
     return " (tasks whose state/action sizes fit: " + "; ".join(
         f"--env.type={s.suite} --env.task={s.name}" for s in fits) + ")"
-
-
-def _find_owning_pipeline(env_cfg: EnvConfig, max_depth: int = 16) -> tuple[PreTrainedConfig | None, dict | None]:
-    """``(policy_cfg, rename_map)`` of the LeRobot pipeline using ``env_cfg``, found on the call stack.
-
-    Matches a frame whose local ``cfg`` has ``cfg.env is env_cfg`` (``lerobot-eval``'s
-    ``EvalPipelineConfig``, ``lerobot-train``'s ``TrainPipelineConfig``), or a call
-    ``make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=...)``. Identity (``is``) checks only,
-    so an unrelated config on the stack is never picked up.
-    """
-    frame = sys._getframe(1)
-    policy_cfg = rename_map = None
-    try:
-        for _ in range(max_depth):
-            if frame is None:
-                break
-            loc = frame.f_locals
-            if policy_cfg is None and loc.get("env_cfg") is env_cfg and isinstance(loc.get("policy_cfg"),
-                                                                                    PreTrainedConfig):
-                policy_cfg = loc["policy_cfg"]
-            cfg = loc.get("cfg")
-            if cfg is not None and cfg is not env_cfg and getattr(cfg, "env", None) is env_cfg:
-                if policy_cfg is None and isinstance(getattr(cfg, "policy", None), PreTrainedConfig):
-                    policy_cfg = cfg.policy
-                rename_map = getattr(cfg, "rename_map", None)
-                break
-            frame = frame.f_back
-    finally:
-        del frame
-    return policy_cfg, rename_map
 
 
 @EnvConfig.register_subclass("maniskill")
