@@ -50,14 +50,14 @@ BC_CELLS: list[tuple[str, str, list[str], int]] = [
     ("diffusion DDPM-100", "diffusion", ["--policy.diffusion_sampler=ddpm", "--policy.num_inference_steps=100"], 100),
     ("D2PPO BC (diffusion + dispersive), DDIM-10", "d2ppo", [], 10),
 ]
-# (label, BC method or None for from-scratch, dmpo-finetune --algo)
-FT_METHODS: list[tuple[str, str | None, str]] = [
-    ("DMPO", "dmpo", "dmpo"),
-    ("DPPO", "diffusion", "dppo"),
-    ("D2PPO", "d2ppo", "dppo"),
-    ("FPO", "flow", "fpo"),
-    ("Gaussian PPO (scratch)", None, "gaussian"),
-]
+# name -> (label, BC method or None for from-scratch, dmpo-finetune --algo)
+FT_METHODS: dict[str, tuple[str, str | None, str]] = {
+    "dmpo": ("DMPO", "dmpo", "dmpo"),
+    "dppo": ("DPPO", "diffusion", "dppo"),
+    "d2ppo": ("D2PPO", "d2ppo", "dppo"),
+    "fpo": ("FPO", "flow", "fpo"),
+    "gaussian": ("Gaussian PPO (scratch)", None, "gaussian"),
+}
 
 
 def _sampler_args(cell_args: list[str], nfe: int) -> dict:
@@ -129,12 +129,21 @@ def bc_stage(args, data: Path, out: Path) -> tuple[dict, dict]:
 
 
 def ft_stage(args, ckpts: dict, out: Path) -> dict:
+    """Run the selected fine-tuning runs (``--ft-methods`` x ``--ft-seeds``), then collect every finished
+    run in ``out`` (also those of other invocations, e.g. another seed run in parallel)."""
+    seeds = [int(s) for s in args.ft_seeds.split(",")]
+    selected = args.ft_methods.split(",")
+    unknown = [m for m in selected if m not in FT_METHODS]
+    if unknown:
+        raise SystemExit(f"unknown --ft-methods {unknown}; choose from {list(FT_METHODS)}")
     runs: dict[str, list[dict]] = {}
-    for label, method, algo in FT_METHODS:
-        for seed in [int(s) for s in args.ft_seeds.split(",")]:
+    for name, (label, method, algo) in FT_METHODS.items():
+        for seed in range(max(seeds) + 10):
             run_dir = out / f"ft_{algo}_{method or 'scratch'}_s{seed}"
             metrics = run_dir / "metrics.jsonl"
             done = (run_dir / "summary.json").exists() or (run_dir / "done.json").exists()
+            if not done and (name not in selected or seed not in seeds):
+                continue
             if not done:
                 if run_dir.exists():
                     shutil.rmtree(run_dir)
@@ -190,8 +199,10 @@ def write(out: Path, args, bc: dict, ft: dict) -> None:
         lines.append(f"| {label} | {r['success_rate']:.0%} | [{r['ci95'][0]:.0%}, {r['ci95'][1]:.0%}] | {r['nfe']} | "
                      f"{r['ms_per_chunk']:.2f} | {r['params'] / 1e6:.2f} M | {r['train_s'] / 60:.1f} min |")
     if ft:
+        seeds = sorted({r["seed"] for rs in ft.values() for r in rs})
         lines += ["", f"Fine-tuning: `dmpo-finetune --algo=...` from the BC checkpoints above (Gaussian PPO from "
-                  f"scratch), {args.ft_env_steps} env steps per run, seeds {args.ft_seeds}; options `{args.ft_args}` "
+                  f"scratch), {args.ft_env_steps} env steps per run, training seeds {seeds} (runs per method in the "
+                  f"table); options `{args.ft_args}` "
                   f"(DPPO also `{args.dppo_args}`). Success: {args.ft_eval_episodes} held-out episodes per "
                   "evaluation (training seed s: env seeds held_out_seed(s) = s + 1,000,000 onwards; the training "
                   "envs use seeds s, s + 1, ...), the score `lerobot-eval` gives (e ~ N(0, I), no exploration noise; "
@@ -200,6 +211,7 @@ def write(out: Path, args, bc: dict, ft: dict) -> None:
                   "env steps / s while training |",
                   "|---|---:|---:|---|---:|---:|---:|"]
         for label, runs in ft.items():
+            label = f"{label} ({len(runs)} run{'s' if len(runs) > 1 else ''})"
             n = args.ft_eval_episodes
             first = [_score(r["rows"][0]) for r in runs]
             last_rows = [[row for row in r["rows"] if _score(row) is not None][-1] for r in runs]
@@ -243,14 +255,15 @@ def plot(path: Path, args, ft: dict) -> None:
             ys = [statistics.mean(pts[x]) for x in xs]
             ci = [reporting.wilson_interval(round(statistics.mean(pts[x]) * n * len(pts[x])), n * len(pts[x]))
                   for x in xs]
-            line, = ax.plot(xs, ys, marker="o", ms=3, label=label)
+            line, = ax.plot(xs, ys, marker="o", ms=3, label=f"{label} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
             ax.fill_between(xs, [c[0] for c in ci], [c[1] for c in ci], color=line.get_color(), alpha=0.15)
     axes[0].set(xlabel="env steps", ylabel="held-out success", ylim=(-0.02, 1.02))
     axes[1].set(xlabel="wall-clock (s, one CPU thread)", ylim=(-0.02, 1.02))
     for ax in axes:
         ax.grid(alpha=0.3)
     axes[1].legend(fontsize=7)
-    fig.suptitle(f"{args.task}: fine-tuning from the same demonstrations ({len(runs)} seed(s), 95% CI)", fontsize=10)
+    fig.suptitle(f"{args.task}: fine-tuning from the same demonstrations (held-out success, pooled 95% CI)",
+                 fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -266,6 +279,7 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=100)
     p.add_argument("--ft-env-steps", type=int, default=100_000, help="0: BC only")
     p.add_argument("--ft-seeds", default="0")
+    p.add_argument("--ft-methods", default=",".join(FT_METHODS), help=f"subset of {','.join(FT_METHODS)}")
     p.add_argument("--ft-eval-every", type=int, default=10, help="dmpo-finetune iterations between evaluations")
     p.add_argument("--ft-eval-episodes", type=int, default=50)
     p.add_argument("--ft-args", default="--num_envs=16 --env_steps_per_batch=2048 --actor_lr=5e-6 --bc_coeff=0.0",
