@@ -128,11 +128,11 @@ def bc_stage(args, data: Path, out: Path) -> tuple[dict, dict]:
     return ckpts, rows
 
 
-def ft_stage(args, ckpts: dict, out: Path) -> dict:
+def ft_stage(args, ckpts: dict | None, out: Path, *, collect_only: bool = False) -> dict:
     """Run the selected fine-tuning runs (``--ft-methods`` x ``--ft-seeds``), then collect every finished
     run in ``out`` (also those of other invocations, e.g. another seed run in parallel)."""
     seeds = [int(s) for s in args.ft_seeds.split(",")]
-    selected = args.ft_methods.split(",")
+    selected = [] if collect_only else args.ft_methods.split(",")
     unknown = [m for m in selected if m not in FT_METHODS]
     if unknown:
         raise SystemExit(f"unknown --ft-methods {unknown}; choose from {list(FT_METHODS)}")
@@ -292,7 +292,7 @@ def main() -> None:
     (out / "logs").mkdir(parents=True, exist_ok=True)
     if args.report_only:
         res = json.loads((out / "results.json").read_text())
-        write(out, args, res["bc"], res["ft"])
+        write(out, args, res["bc"], ft_stage(args, None, out, collect_only=True))  # every finished run on disk
         return
     data = Path(args.data).resolve() if args.data else out / "data"
     if not data.exists():
