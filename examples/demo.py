@@ -179,8 +179,8 @@ def main() -> None:
 
     t0 = time.time()
     data = out / "data"
-    run(["dmpo-record", "--task", args.task, "--root", str(data), "--n-episodes", str(args.episodes),
-         "--seed", str(args.seed), "--only-success"], out / "logs" / "record.log", threads)
+    run(["dmpo-record", f"--task={args.task}", f"--root={data}", f"--n_episodes={args.episodes}",
+         f"--seed={args.seed}", "--only_success=true"], out / "logs" / "record.log", threads)
     record_info = {}
     meta = data / "meta" / "dmpo_record.json"
     if meta.exists():

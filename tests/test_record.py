@@ -43,8 +43,8 @@ def _leftovers(root: Path) -> list[Path]:
 def cli_dataset(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
     """The CLI, as a user runs it."""
     root = tmp_path_factory.mktemp("rec") / "fetch"
-    proc = run_cli(["dmpo-record", "--task", TASK, "--root", str(root), "--n-episodes", str(N_EPISODES),
-                    "--seed", str(SEED)], timeout=300)
+    proc = run_cli(["dmpo-record", f"--task={TASK}", f"--root={root}", f"--n_episodes={N_EPISODES}",
+                    f"--seed={SEED}"], timeout=300)
     return root, proc
 
 
@@ -164,23 +164,24 @@ def test_existing_root_is_never_overwritten(tmp_path, capsys):
     with pytest.raises(FileExistsError, match="pick a new --root or delete"):
         record_dataset(TASK, root, 1, progress=False)
     assert (root / "keep.txt").read_text() == "mine" and sorted(p.name for p in root.iterdir()) == ["keep.txt"]
-    with pytest.raises(SystemExit) as exc:
-        main(["--task", TASK, "--root", str(root), "--n-episodes", "1"])
-    assert exc.value.code == 2 and "already exists" in capsys.readouterr().err
+    assert main([f"--task={TASK}", f"--root={root}", "--n_episodes=1"]) == 2
+    assert "already exists" in capsys.readouterr().err
 
 
 def test_unknown_task_lists_the_known_ones(tmp_path, capsys):
     with pytest.raises(ValueError, match=r"unknown task 'PickCub-v1'; known tasks: ") as exc:
         record_dataset("PickCub-v1", tmp_path / "x", 1, progress=False)
     assert "PickCube-v1" in str(exc.value) and TASK in str(exc.value)
-    with pytest.raises(SystemExit) as exit_:
-        main(["--task", "PickCub-v1", "--root", str(tmp_path / "x")])
-    assert exit_.value.code == 2 and "known tasks" in capsys.readouterr().err
+    assert main(["--task=PickCub-v1", f"--root={tmp_path / 'x'}"]) == 2
+    assert "known tasks" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
-    assert main(["--list-tasks"]) == 0 and "PickCube-v1" in capsys.readouterr().out
+    assert main(["--list_tasks=true"]) == 0 and "PickCube-v1" in capsys.readouterr().out
+    assert main(["--list-tasks"]) == 0 and "PickCube-v1" in capsys.readouterr().out  # the earlier spelling
     with pytest.raises(SystemExit) as exit_:
         main(["--help"])
-    assert exit_.value.code == 0 and "--only-success" in capsys.readouterr().out
+    assert exit_.value.code == 0 and "--only_success bool" in capsys.readouterr().out
+    assert main(["--obs_type=rgb"]) == 2 and "--obs_type='rgb' is unknown" in capsys.readouterr().err
+    assert main(["--n_episodes=many"]) == 2 and "many" in capsys.readouterr().err
 
 
 def test_interrupted_recording_leaves_no_dataset(tmp_path, monkeypatch):
@@ -212,8 +213,8 @@ def test_interrupted_recording_leaves_no_dataset(tmp_path, monkeypatch):
 
 def test_ctrl_c_of_the_cli_leaves_no_dataset(tmp_path):
     root = tmp_path / "sigint"
-    cmd = [str(VENV_BIN / "dmpo-record"), "--task", TASK, "--root", str(root), "--n-episodes", "100000",
-           "--no-progress"]
+    cmd = [str(VENV_BIN / "dmpo-record"), f"--task={TASK}", f"--root={root}", "--n_episodes=100000",
+           "--progress=false"]
     # A runner started in the background (CI, nohup) ignores SIGINT and its children inherit that;
     # give the recorder the default disposition so Python turns SIGINT into KeyboardInterrupt.
     proc = subprocess.Popen(cmd, env=TEST_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

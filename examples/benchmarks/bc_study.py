@@ -207,8 +207,8 @@ def main() -> None:
     (out / "logs").mkdir(parents=True, exist_ok=True)
     data = out / "data"
     if not data.exists():
-        reporting.run_logged(["dmpo-record", "--task", args.task, "--root", str(data), "--n-episodes",
-                              str(args.demos), "--seed", str(args.seed), "--only-success"],
+        reporting.run_logged(["dmpo-record", f"--task={args.task}", f"--root={data}", f"--n_episodes={args.demos}",
+                              f"--seed={args.seed}", "--only_success=true"],
                              out / "logs" / "record.log", threads=1)
     jobs = [(n, int(s), int(seed)) for s in args.steps.split(",") for seed in args.train_seeds.split(",")
             for n in names]

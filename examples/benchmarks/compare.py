@@ -296,8 +296,8 @@ def main() -> None:
         return
     data = Path(args.data).resolve() if args.data else out / "data"
     if not data.exists():
-        reporting.run_logged(["dmpo-record", "--task", args.task, "--root", str(data), "--n-episodes",
-                              str(args.demos), "--seed", "0", "--only-success"], out / "logs" / "record.log", threads=1)
+        reporting.run_logged(["dmpo-record", f"--task={args.task}", f"--root={data}", f"--n_episodes={args.demos}",
+                              "--seed=0", "--only_success=true"], out / "logs" / "record.log", threads=1)
     ckpts, bc = bc_stage(args, data, out)
     ft = ft_stage(args, ckpts, out) if args.ft_env_steps > 0 else {}
     write(out, args, bc, ft)

@@ -228,8 +228,9 @@ def main(argv: list[str] | None = None) -> dict:
 
     # 1. demonstrations
     data = out / "data"
-    times["record"] = run_logged(["dmpo-record", "--task", args.task, "--root", str(data), "--n-episodes",
-                               str(args.demos), "--seed", str(args.seed), "--only-success", "--no-progress"],
+    times["record"] = run_logged(["dmpo-record", f"--task={args.task}", f"--root={data}",
+                                  f"--n_episodes={args.demos}", f"--seed={args.seed}", "--only_success=true",
+                                  "--progress=false"],
                               out / "logs" / "record.log", threads=args.threads)
     record_info = json.loads((data / "meta" / "dmpo_record.json").read_text())
 

@@ -192,8 +192,8 @@ def ensure_dataset(task: str, args) -> tuple[Path, dict]:
     sidecar = root / "meta" / "dmpo_record.json"
     if not root.exists():
         say(f"{task}: recording {args.episodes} expert episodes")
-        reporting.run_logged(["dmpo-record", "--task", task, "--root", str(root), "--n-episodes", str(args.episodes),
-                              "--seed", str(args.seed), "--only-success", "--no-progress"],
+        reporting.run_logged(["dmpo-record", f"--task={task}", f"--root={root}", f"--n_episodes={args.episodes}",
+                              f"--seed={args.seed}", "--only_success=true", "--progress=false"],
                              args.out / "logs" / f"record_{task}.log", threads=args.threads, verbose=False)
     info = json.loads(sidecar.read_text())  # dmpo-record renames into place only once complete
     if info.get("n_episodes_attempted") != args.episodes or info.get("seed") != args.seed:

@@ -43,7 +43,7 @@ class TaskEnvConfig(EnvConfig):
     """Common part of the ``maniskill`` and ``gymnasium_robotics`` env configs.
 
     Args:
-        task: task name, one of the suite's tasks (``dmpo-record --list-tasks``).
+        task: task name, one of the suite's tasks (``dmpo-record --list_tasks=true``).
         fps: control frequency; ``None`` = the task's (it is the simulator's, changing it has no effect
             on the dynamics, only on what LeRobot reports).
         episode_length: time limit of one evaluation episode; ``None`` = the task's default.
@@ -207,7 +207,7 @@ class TaskEnvConfig(EnvConfig):
                     f"--rename_map='{{\"{OBS_IMAGES}.{first}\": \"{key}\"}}'.")
         return (f"This env provides {sorted(env_to_policy_features(self))}: evaluate the policy on the task it "
                 f"was trained on{_fitting_tasks(policy_cfg)}, or retrain it on data of {spec.name} "
-                f"(dmpo-record --task {spec.name}).")
+                f"(dmpo-record --task={spec.name}).")
 
     def _shape_hint(self, ft: PolicyFeature, got: tuple, spec: TaskSpec, policy_cfg: PreTrainedConfig) -> str:
         want = tuple(ft.shape)
@@ -217,7 +217,7 @@ class TaskEnvConfig(EnvConfig):
             return f"The policy expects non-square {want[1]}x{want[2]} images; these envs render square ones."
         return (f"The policy was trained on a different task or state layout: evaluate it on its own task"
                 f"{_fitting_tasks(policy_cfg)}, or retrain it on data recorded from {spec.name} "
-                f"(dmpo-record --task {spec.name}).")
+                f"(dmpo-record --task={spec.name}).")
 
 
 def _fitting_tasks(policy_cfg: PreTrainedConfig) -> str:

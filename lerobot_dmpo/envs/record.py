@@ -31,7 +31,6 @@ leaves nothing at ``root`` that could load as a truncated dataset.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -337,79 +336,95 @@ def _make_report(task: str, root: Path, repo_id: str, episodes: list[EpisodeReco
 
 
 # ---------------------------------------------------------------------- CLI
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="dmpo-record",
-        description=(
-            "Record scripted-expert demonstrations of a simulated task into a LeRobotDataset v3 "
-            "(observation.state, optional observation.images.<camera>, action, next.reward, "
-            "next.done, next.success, a task string). Episode i uses env seed SEED+i, so the "
-            "same arguments always give the same dataset."
-        ),
-        epilog=(
-            "examples:\n"
-            "  dmpo-record --task PickCube-v1 --root data/pickcube --n-episodes 100\n"
-            "  dmpo-record --task PickCube-v1 --root data/pickcube_px --n-episodes 50 "
-            "--obs-type pixels_agent_pos --image-size 64 --only-success\n"
-            "  dmpo-record --task FetchPickAndPlace-v4 --root data/fetch --n-episodes 200\n"
-            "  dmpo-record --list-tasks\n\n"
-            "then train with:\n"
-            "  lerobot-train --policy.type=dmpo --dataset.repo_id=local/pickcube "
-            "--dataset.root=data/pickcube ...\n"
-            "and evaluate with:\n"
-            "  lerobot-eval --policy.path=CKPT --env.type=maniskill --env.task=PickCube-v1"
-        ),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("--task", help="task name (see --list-tasks), e.g. PickCube-v1, FetchPickAndPlace-v4")
-    p.add_argument("--root", help="output dataset directory; must not exist yet (never overwritten)")
-    p.add_argument("--n-episodes", "--n_episodes", dest="n_episodes", type=int, default=50,
-                   help="episodes to attempt (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0,
-                   help="base seed: episode i uses env seed SEED+i (default: %(default)s)")
-    p.add_argument("--obs-type", "--obs_type", dest="obs_type", choices=OBS_TYPES, default="state",
-                   help="'state' (agent_pos only) or 'pixels_agent_pos' (adds every camera of the task) "
-                        "(default: %(default)s)")
-    p.add_argument("--image-size", "--image_size", dest="image_size", type=int, default=64,
-                   help="side of the square camera images, pixels_agent_pos only (default: %(default)s)")
-    p.add_argument("--only-success", "--only_success", dest="only_success", action="store_true",
-                   help="keep only episodes in which the expert succeeded")
-    p.add_argument("--repo-id", "--repo_id", dest="repo_id", default=None,
-                   help="dataset id stored in the metadata (default: local/<root directory name>)")
-    p.add_argument("--video", dest="use_videos", action="store_true",
-                   help="store cameras as MP4 videos instead of PNG images (images load faster on CPU)")
-    p.add_argument("--strategy", default=None,
-                   help="force one expert strategy (default: drawn at random per episode)")
-    p.add_argument("--max-episode-steps", "--max_episode_steps", dest="max_episode_steps", type=int,
-                   default=None, help="episode time limit (default: the task's)")
-    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
-    p.add_argument("--list-tasks", action="store_true", help="list the known tasks and exit")
-    return p
+@dataclass
+class RecordConfig:
+    """``dmpo-record``: scripted-expert demonstrations of a simulated task -> a LeRobotDataset v3
+    (observation.state, optional observation.images.<camera>, action, next.reward, next.done,
+    next.success, a task string). Episode i uses env seed seed + i, so the same options always give the
+    same dataset. Flags are draccus-style, like lerobot-train and dmpo-finetune::
+
+        dmpo-record --task=PickCube-v1 --root=data/pickcube --n_episodes=100
+        dmpo-record --task=PickCube-v1 --root=data/pickcube_px --n_episodes=50 --obs_type=pixels_agent_pos \\
+            --image_size=64 --only_success=true
+        dmpo-record --list_tasks=true
+
+    then ``lerobot-train --policy.type=dmpo --dataset.repo_id=local/pickcube --dataset.root=data/pickcube ...``
+    and ``lerobot-eval --policy.path=CKPT --env.type=maniskill --env.task=PickCube-v1``.
+    """
+
+    task: str = ""  # task name (--list_tasks=true lists them), e.g. PickCube-v1, FetchPickAndPlace-v4
+    root: str = ""  # output dataset directory; must not exist yet (never overwritten)
+    n_episodes: int = 50  # episodes to attempt
+    seed: int = 0  # base seed: episode i uses env seed seed + i
+    obs_type: str = "state"  # 'state' (agent_pos only) or 'pixels_agent_pos' (adds every camera of the task)
+    image_size: int = 64  # side of the square camera images (pixels_agent_pos only)
+    only_success: bool = False  # keep only the episodes in which the expert succeeded
+    repo_id: str | None = None  # dataset id stored in the metadata (default: local/<root directory name>)
+    use_videos: bool = False  # store cameras as MP4 videos instead of PNG images (images load faster on CPU)
+    strategy: str | None = None  # force one expert strategy (default: drawn at random per episode)
+    max_episode_steps: int | None = None  # episode time limit (default: the task's)
+    progress: bool = True  # progress bar
+    list_tasks: bool = False  # list the known tasks and exit
+
+    def __post_init__(self) -> None:
+        if self.obs_type not in OBS_TYPES:
+            raise ValueError(f"--obs_type={self.obs_type!r} is unknown; choose one of {list(OBS_TYPES)}")
+        for name in ("n_episodes", "image_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
+
+
+# the argparse spellings of earlier versions, still accepted
+_LEGACY_FLAGS = {"--only-success": "--only_success=true", "--video": "--use_videos=true",
+                 "--no-progress": "--progress=false", "--list-tasks": "--list_tasks=true"}
+
+
+def _normalise_argv(argv: list[str]) -> list[str]:
+    out = []
+    for a in argv:
+        if a in _LEGACY_FLAGS:
+            a = _LEGACY_FLAGS[a]
+        elif a.startswith("--") and not a.startswith("--help"):
+            name, eq, value = a[2:].partition("=")
+            a = "--" + name.replace("-", "_") + eq + value
+        out.append(a)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = _parser()
-    args = parser.parse_args(argv)
-    if args.list_tasks:
+    import draccus
+    from draccus.utils import ParsingError
+
+    args = _normalise_argv(list(sys.argv[1:] if argv is None else argv))
+    try:
+        cfg = draccus.parse(RecordConfig, args=args)
+    except (ValueError, ParsingError) as e:  # a bad value, or a field check of RecordConfig
+        print(f"dmpo-record: error: {e.__cause__ or e}", file=sys.stderr)
+        return 2
+    if cfg.list_tasks:
         for name in list_tasks():
             spec = get_task(name)
             print(f"{name:24s} suite={spec.suite:18s} state_dim={spec.state_dim:<3d} action_dim={spec.action_dim} "
                   f"cameras={','.join(spec.cameras) or '-'}  strategies={','.join(spec.make_expert().strategies)}")
         return 0
-    if not args.task or not args.root:
-        parser.error("--task and --root are required (see --list-tasks for the task names)")
+    if not cfg.task or not cfg.root:
+        print("dmpo-record: error: --task and --root are required (--list_tasks=true lists the task names)",
+              file=sys.stderr)
+        return 2
     try:
         report = record_dataset(
-            args.task, args.root, args.n_episodes, seed=args.seed, obs_type=args.obs_type,
-            image_size=args.image_size, only_success=args.only_success, repo_id=args.repo_id,
-            use_videos=args.use_videos, strategy=args.strategy, max_episode_steps=args.max_episode_steps,
-            progress=args.progress,
+            cfg.task, cfg.root, cfg.n_episodes, seed=cfg.seed, obs_type=cfg.obs_type,
+            image_size=cfg.image_size, only_success=cfg.only_success, repo_id=cfg.repo_id,
+            use_videos=cfg.use_videos, strategy=cfg.strategy, max_episode_steps=cfg.max_episode_steps,
+            progress=cfg.progress,
         )
     except (ValueError, FileExistsError) as e:
-        parser.exit(2, f"dmpo-record: error: {e}\n")
+        print(f"dmpo-record: error: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
-        parser.exit(130, "dmpo-record: interrupted; no dataset was written\n")
-    if not args.progress:  # with the bar on, record_dataset printed it already
+        print("dmpo-record: interrupted; no dataset was written", file=sys.stderr)
+        return 130
+    if not cfg.progress:  # with the bar on, record_dataset printed it already
         print(report.summary())
     return 0
 
