@@ -148,11 +148,17 @@ def test_resume_continues_from_last_checkpoint(tmp_path):
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000001", "000002", "000003", "000004", "last"]
 
 
-def test_resume_from_damaged_training_state_names_the_file(tmp_path):
+def _one_iteration_run(tmp_path: Path) -> tuple[Path, Path]:
+    """A one-iteration fine-tuning run to resume from: ``(checkpoint, output_dir)``."""
     ckpt = _save_tiny_checkpoint(tmp_path / "bc" / "pretrained_model")
     out = tmp_path / "out"
     run(_cfg(ckpt, out, num_envs=2, env_steps_per_batch=64, minibatch_size=16, num_epochs=1, eval_episodes=1,
              total_env_steps=64))
+    return ckpt, out
+
+
+def test_resume_from_damaged_training_state_names_the_file(tmp_path):
+    ckpt, out = _one_iteration_run(tmp_path)
     state_file = out / "checkpoints" / "last" / "training_state.pt"
     state_file.write_bytes(state_file.read_bytes()[:100])
     with pytest.raises(ValueError, match="cannot read .*training_state.pt.*damaged"):
@@ -175,10 +181,7 @@ def _record_call(msg: str) -> str:
 
 
 def test_training_state_with_a_pickle_payload_is_refused(tmp_path):
-    ckpt = _save_tiny_checkpoint(tmp_path / "bc" / "pretrained_model")
-    out = tmp_path / "out"
-    run(_cfg(ckpt, out, num_envs=2, env_steps_per_batch=64, minibatch_size=16, num_epochs=1, eval_episodes=1,
-             total_env_steps=64))
+    ckpt, out = _one_iteration_run(tmp_path)
     state_file = out / "checkpoints" / "last" / "training_state.pt"
     state = torch.load(state_file, weights_only=True)  # what the package writes loads safely
     state["history"]["note"] = _Payload()

@@ -375,14 +375,15 @@ class ChainActor(_PolicyActor):
         super().prepare_for_saving()
         self.policy.config.frozen_chain_steps = self.first_ft
 
-    def sigma(self, z: Tensor, cond: Tensor, k: int, gen_std: float, net: DMPOModel) -> Tensor:
-        """Exploration std of transition ``k`` from state ``z`` (full chunk shape)."""
+    def sigma(self, z: Tensor, cond: Tensor, t: Tensor, gen_std: float, net: DMPOModel) -> Tensor:
+        """Exploration std of the transition that starts from state ``z`` at chain time ``t`` (full chunk
+        shape); ``gen_std`` is the generator's own std of that transition."""
         raise NotImplementedError
 
     def _transition(self, chain: Chain, z: Tensor, k: int, cond: Tensor, net: DMPOModel) -> tuple[Tensor, Tensor]:
         """Mean and std of transition ``k`` (the last one restricted to the executed rows)."""
         mu, gen_std = chain.step(net.u_fn(cond), z, k)
-        sigma = self.sigma(z, cond, k, gen_std, net)
+        sigma = self.sigma(z, cond, chain.times[k], gen_std, net)
         if k == self.num_steps - 1:
             mu, sigma = mu[:, self.window], sigma[:, self.window]
         return mu, sigma
@@ -489,9 +490,8 @@ class DMPOActor(ChainActor):
         if self.policy.ema_model is not None:
             self.policy.ema_model.exploration_std.set_bounds(sigma_min, sigma_max)
 
-    def sigma(self, z, cond, k, gen_std, net):
-        t = self.chain().times[k].to(device=z.device, dtype=z.dtype)
-        return net.exploration_std(z, cond, t.expand(z.shape[0]))
+    def sigma(self, z, cond, t, gen_std, net):
+        return net.exploration_std(z, cond, t.to(device=z.device, dtype=z.dtype).expand(z.shape[0]))
 
 
 class DPPOActor(ChainActor):
@@ -506,7 +506,7 @@ class DPPOActor(ChainActor):
         self.min_std = float(min_std)
         super().__init__(policy, **kwargs)
 
-    def sigma(self, z, cond, k, gen_std, net):
+    def sigma(self, z, cond, t, gen_std, net):
         return torch.full_like(z, max(gen_std, self.min_std))
 
 

@@ -24,17 +24,17 @@ With ``K < T`` sampling steps the timesteps are ``s_k = (K - 1 - k) * (T // K)``
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
+from .meanflow import VelocityFn
+
 BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
 DIFFUSION_SAMPLERS = ("ddim", "ddpm")
-
-VelocityFn = Callable[[Tensor, Tensor, Tensor], Tensor]
 
 
 @dataclass(frozen=True)
@@ -52,18 +52,11 @@ class DiffusionSchedule:
 
     def betas(self) -> Tensor:
         """``(T,)`` float64 betas."""
-        T = self.num_train_steps
-        if self.beta_schedule == "linear":
-            return torch.linspace(1e-4, 0.02, T, dtype=torch.float64)
-
-        def abar(x: float) -> float:
-            return math.cos((x + 0.008) / 1.008 * math.pi / 2) ** 2
-
-        return torch.tensor([min(1 - abar((i + 1) / T) / abar(i / T), 0.999) for i in range(T)], dtype=torch.float64)
+        return _betas(self.num_train_steps, self.beta_schedule).clone()
 
     def alphas_cumprod(self) -> Tensor:
         """``(T,)`` float64 ``abar_s``."""
-        return torch.cumprod(1.0 - self.betas(), dim=0)
+        return _alphas_cumprod(self.num_train_steps, self.beta_schedule).clone()
 
     def timesteps(self, num_steps: int) -> list[int]:
         """The ``num_steps`` sampling timesteps, from noisiest to cleanest (``s_k = (K-1-k) * (T // K)``)."""
@@ -76,9 +69,21 @@ class DiffusionSchedule:
         return [(num_steps - 1 - k) * stride for k in range(num_steps)]
 
 
-def network_time(s: Tensor | int, schedule: DiffusionSchedule) -> Tensor:
-    """Continuous time ``t = s / T`` passed to the shared velocity network."""
-    return torch.as_tensor(s, dtype=torch.float32) / schedule.num_train_steps
+# Computed once per (T, schedule): every training step and every sampling step reads them.
+@functools.lru_cache(maxsize=16)
+def _betas(T: int, beta_schedule: str) -> Tensor:
+    if beta_schedule == "linear":
+        return torch.linspace(1e-4, 0.02, T, dtype=torch.float64)
+
+    def abar(x: float) -> float:
+        return math.cos((x + 0.008) / 1.008 * math.pi / 2) ** 2
+
+    return torch.tensor([min(1 - abar((i + 1) / T) / abar(i / T), 0.999) for i in range(T)], dtype=torch.float64)
+
+
+@functools.lru_cache(maxsize=16)
+def _alphas_cumprod(T: int, beta_schedule: str) -> Tensor:
+    return torch.cumprod(1.0 - _betas(T, beta_schedule), dim=0)
 
 
 def ddpm_loss(
@@ -96,7 +101,8 @@ def ddpm_loss(
         noise = torch.randn(action.shape, device=action.device, dtype=action.dtype, generator=generator)
     if timesteps is None:
         timesteps = torch.randint(0, schedule.num_train_steps, (b,), device=action.device, generator=generator)
-    abar = schedule.alphas_cumprod().to(device=action.device, dtype=action.dtype)[timesteps]
+    abar = _alphas_cumprod(schedule.num_train_steps, schedule.beta_schedule).to(
+        device=action.device, dtype=action.dtype)[timesteps]
     shape = (b, *([1] * (action.dim() - 1)))
     z = abar.sqrt().view(shape) * action + (1 - abar).sqrt().view(shape) * noise
     t = timesteps.to(action.dtype) / schedule.num_train_steps
@@ -104,7 +110,7 @@ def ddpm_loss(
 
 
 def _abar_pair(schedule: DiffusionSchedule, s: int, s_prev: int) -> tuple[float, float]:
-    abar = schedule.alphas_cumprod()
+    abar = _alphas_cumprod(schedule.num_train_steps, schedule.beta_schedule)
     return float(abar[s]), (float(abar[s_prev]) if s_prev >= 0 else 1.0)
 
 
