@@ -11,7 +11,7 @@ export WANDB_MODE ?= disabled
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-finetune bench-one-step bench-bc bench-compare clean
+.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-finetune bench-one-step bench-bc bench-compare bench-faults bench-long clean
 
 install: $(STAMP)
 
@@ -52,6 +52,14 @@ bench-finetune: $(STAMP)
 ## One step vs four: the controlled problem (minutes), then lerobot-train/lerobot-eval on both tasks (hours).
 bench-one-step: $(STAMP)
 	$(VENV)/bin/python examples/benchmarks/one_step_gap.py --steps 1500
+
+## Faults survived and bad input refused: kill -9 + resume of both trainers, damaged files (minutes).
+bench-faults: $(STAMP)
+	$(VENV)/bin/python examples/benchmarks/faults.py --out outputs/benchmarks/faults --overwrite
+
+## 10,000 BC steps and 200 PPO iterations at the defaults: no NaN/inf, gradient norms, BC learning curve (about an hour).
+bench-long: $(STAMP)
+	$(VENV)/bin/python examples/benchmarks/long_run.py --out outputs/benchmarks/long_run
 
 ## DMPO beside flow matching, diffusion (DDIM/DDPM), D2PPO, DPPO, FPO and Gaussian PPO (hours on this CPU).
 COMPARE_ARGS ?= --ft-seeds 0,1

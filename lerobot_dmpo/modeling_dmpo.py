@@ -6,6 +6,7 @@
 
 import copy
 from collections import deque
+from pathlib import Path
 
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -189,11 +190,20 @@ class DMPOPolicy(PreTrainedPolicy):
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
         """LeRobot's loader, strict (every weight of this config must be in the file, no silent
-        partial load), with errors that name the file."""
+        partial load), with errors that name the file; the processor files beside it are checked
+        first (:func:`~lerobot_dmpo.processor_dmpo.check_saved_processors`) and the weights after
+        (no NaN / inf), so a damaged checkpoint stops here, before anything acts with it."""
         from safetensors import SafetensorError
 
+        from .processor_dmpo import check_saved_processors
+
+        check_saved_processors(Path(model_file).parent)
         try:
-            return super()._load_as_safetensor(model, model_file, map_location, True)
+            model = super()._load_as_safetensor(model, model_file, map_location, True)
+            bad = [k for k, v in model.state_dict().items() if v.is_floating_point() and not torch.isfinite(v).all()]
+            if bad:
+                raise ValueError(f"{model_file} holds NaN/inf weights ({bad[:3]}); the checkpoint is damaged")
+            return model
         except SafetensorError as e:
             raise ValueError(
                 f"{model_file} is not a readable safetensors file ({e}): the checkpoint is corrupted or "

@@ -10,11 +10,13 @@ processor step, so it runs wherever the checkpoint's preprocessor runs (``lerobo
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import torch
-from lerobot.configs import FeatureType, PipelineFeatureType, PolicyFeature
+from lerobot.configs import FeatureType, NormalizationMode, PipelineFeatureType, PolicyFeature
 from lerobot.processor import (
     ObservationProcessorStep,
     PolicyAction,
@@ -26,7 +28,8 @@ from lerobot.utils.constants import OBS_IMAGES
 
 from .configuration_dmpo import DMPOConfig
 
-__all__ = ["DMPOInputCheckStep", "FeatureMismatchError", "make_dmpo_pre_post_processors"]
+__all__ = ["DMPOInputCheckStep", "FeatureMismatchError", "check_dataset_stats", "check_saved_processors",
+           "make_dmpo_pre_post_processors"]
 
 
 class FeatureMismatchError(ValueError):
@@ -114,6 +117,8 @@ def make_dmpo_pre_post_processors(
     ``normalization_mapping``, so nothing passes through unnormalised by accident. The RL
     fine-tuning loop uses these same pipelines.
     """
+    if dataset_stats is not None:
+        check_dataset_stats(config, dataset_stats)
     s = make_default_policy_processor_steps(config, dataset_stats)
     inputs = {k: list(ft.shape) for k, ft in (config.input_features or {}).items()
               if ft.type in (FeatureType.STATE, FeatureType.ENV, FeatureType.VISUAL)}
@@ -122,3 +127,71 @@ def make_dmpo_pre_post_processors(
         input_steps=[s.rename_observations, check, s.add_batch_dim, s.to_device, s.normalize],
         output_steps=[s.unnormalize, s.to_cpu],
     )
+
+
+_STATS_OF_MODE = {NormalizationMode.MIN_MAX: ("min", "max"), NormalizationMode.MEAN_STD: ("mean", "std"),
+                  NormalizationMode.QUANTILES: ("q01", "q99"), NormalizationMode.QUANTILE10: ("q10", "q90")}
+
+
+def check_dataset_stats(config: DMPOConfig, dataset_stats: dict[str, dict[str, Any]]) -> None:
+    """Refuse dataset statistics that lack what a feature's normalisation needs (LeRobot's normaliser
+    would pass such a feature through unnormalised, and the policy would train on raw values)."""
+    for key, ft in {**(config.input_features or {}), **(config.output_features or {})}.items():
+        mode = config.normalization_mapping.get(ft.type.value, NormalizationMode.IDENTITY)
+        need = _STATS_OF_MODE.get(mode, ())
+        have = dataset_stats.get(key) or {}
+        missing = [n for n in need if n not in have]
+        if missing:
+            raise ValueError(
+                f"the dataset statistics (the dataset's meta/stats.json) have no {missing} for `{key}`, which "
+                f"the dmpo policy normalises with {mode.value}; the file is damaged or incomplete: recompute "
+                "it (lerobot.datasets.compute_stats) or record the dataset again"
+            )
+        for n in need:
+            v = torch.as_tensor(have[n], dtype=torch.float32)
+            if not torch.isfinite(v).all():
+                raise ValueError(f"the dataset statistics (meta/stats.json) for `{key}` hold NaN/inf in {n!r}")
+
+
+_REQUIRED_STEPS = {"policy_preprocessor.json": "normalizer_processor",
+                   "policy_postprocessor.json": "unnormalizer_processor"}
+
+
+def check_saved_processors(folder: str | Path) -> None:
+    """Check the processor files of a local ``dmpo`` checkpoint before LeRobot loads them: each JSON
+    parses, keeps its (un)normaliser step, and every state file it names is a readable safetensors
+    file. Raises ``ValueError`` naming the file; a folder without processor files is left to LeRobot."""
+    from safetensors import SafetensorError, safe_open
+
+    folder = Path(folder)
+    for name, required in _REQUIRED_STEPS.items():
+        path = folder / name
+        if not path.is_file():
+            continue
+        try:
+            spec = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ValueError(f"{path} is not valid JSON ({e}); the checkpoint is damaged: save or download it "
+                             "again") from e
+        steps = spec.get("steps") if isinstance(spec, dict) else None
+        if not isinstance(steps, list):
+            raise ValueError(f"{path} has no list of `steps`; the checkpoint is damaged")
+        names = [st.get("registry_name") for st in steps if isinstance(st, dict)]
+        if required not in names:
+            raise ValueError(f"{path} has no {required!r} step (its steps: {names}): the policy would see "
+                             "unnormalised values; the checkpoint is damaged")
+        for st in steps:
+            state_file = st.get("state_file") if isinstance(st, dict) else None
+            if not state_file:
+                continue
+            state_path = folder / state_file
+            if not state_path.is_file():
+                raise ValueError(f"{state_path} is missing (named by {name}); the checkpoint is incomplete")
+            try:
+                with safe_open(str(state_path), framework="pt") as f:
+                    for k in f.keys():
+                        if not torch.isfinite(f.get_tensor(k)).all():
+                            raise ValueError(f"{state_path} holds NaN/inf in {k!r}; the checkpoint is damaged")
+            except SafetensorError as e:
+                raise ValueError(f"{state_path} is not a readable safetensors file ({e}); the checkpoint is "
+                                 "damaged: save or download it again") from e

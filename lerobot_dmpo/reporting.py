@@ -225,15 +225,16 @@ def run_logged(cmd: list[str], log: str | os.PathLike, *, threads: int, echo: bo
 
 def lerobot_train(data: str | os.PathLike, out: str | os.PathLike, *, steps: int, batch_size: int, seed: int,
                   log: str | os.PathLike, threads: int, extra_args: list[str] = (), echo: bool = False,
-                  log_freq: int | None = None) -> tuple[float, Path]:
-    """Run ``lerobot-train --policy.type=dmpo`` (CPU, no env evaluation, one checkpoint at the end) on a
+                  log_freq: int | None = None, save_freq: int | None = None) -> tuple[float, Path]:
+    """Run ``lerobot-train --policy.type=dmpo`` (CPU, no env evaluation, a checkpoint every ``save_freq``
+    steps, by default only at the end) on a
     local LeRobotDataset; ``extra_args`` e.g. ``--policy.generator=diffusion``. Returns the wall time
     in seconds and the ``pretrained_model/`` folder."""
     data = Path(data)
     seconds = run_logged([
         "lerobot-train", "--policy.type=dmpo", "--policy.device=cpu", "--policy.push_to_hub=false",
         f"--dataset.repo_id=local/{data.name}", f"--dataset.root={data}", f"--output_dir={out}",
-        f"--steps={steps}", f"--batch_size={batch_size}", f"--save_freq={steps}",
+        f"--steps={steps}", f"--batch_size={batch_size}", f"--save_freq={save_freq or steps}",
         f"--log_freq={log_freq or max(1, steps // 20)}", "--num_workers=0", "--env_eval_freq=0",
         "--trackio.enable=false", f"--seed={seed}", *extra_args,
     ], log, threads=threads, echo=echo)

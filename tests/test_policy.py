@@ -174,6 +174,67 @@ def test_corrupted_checkpoint_raises(tmp_path):
         DMPOPolicy.from_pretrained(tmp_path)
 
 
+def _saved_tiny(path):
+    from torchrl_ext.testing import tiny_dmpo_policy
+
+    policy, pre, post = tiny_dmpo_policy(4, 2)
+    for obj in (policy, pre, post):
+        obj.save_pretrained(path)
+    return path
+
+
+@pytest.mark.parametrize("damage", ["truncated_json", "no_normalizer", "truncated_stats", "nan_stats", "nan_weights"])
+def test_damaged_processor_files_and_weights_are_refused_naming_the_file(tmp_path, damage):
+    """The processors beside the weights are checked before anything loads: an error naming the file,
+    never a policy that runs unnormalised or with NaN statistics."""
+    import json
+
+    from safetensors.torch import load_file, save_file
+
+    path = _saved_tiny(tmp_path / "ckpt")
+    pre = path / "policy_preprocessor.json"
+    stats = next(path.glob("policy_preprocessor_step_*_normalizer_processor.safetensors"))
+    if damage == "truncated_json":
+        pre.write_text(pre.read_text()[:200])
+        match = "policy_preprocessor.json is not valid JSON"
+    elif damage == "no_normalizer":
+        spec = json.loads(pre.read_text())
+        spec["steps"] = [st for st in spec["steps"] if st["registry_name"] != "normalizer_processor"]
+        pre.write_text(json.dumps(spec))
+        match = "policy_preprocessor.json has no 'normalizer_processor' step"
+    elif damage == "truncated_stats":
+        stats.write_bytes(stats.read_bytes()[:50])
+        match = f"{stats.name} is not a readable safetensors file"
+    elif damage == "nan_stats":
+        t = load_file(stats)
+        t[sorted(t)[0]] = torch.full_like(t[sorted(t)[0]], float("nan"))
+        save_file(t, stats)
+        match = f"{stats.name} holds NaN/inf"
+    else:
+        w = load_file(path / "model.safetensors")
+        key = sorted(k for k in w if k.startswith("model."))[0]
+        w[key] = torch.full_like(w[key], float("inf"))
+        save_file(w, path / "model.safetensors")
+        match = r"model.safetensors holds NaN/inf weights"
+    with pytest.raises(ValueError, match=match):
+        DMPOPolicy.from_pretrained(path)
+
+
+def test_dataset_stats_without_a_normalised_feature_are_refused():
+    from lerobot_dmpo.processor_dmpo import make_dmpo_pre_post_processors
+
+    cfg = _cfg()
+    stats = {"observation.state": {"min": torch.zeros(6), "max": torch.ones(6)}}
+    with pytest.raises(ValueError, match=r"meta/stats.json\) have no \['min', 'max'\] for `action`"):
+        make_dmpo_pre_post_processors(cfg, stats)
+    stats["action"] = {"min": torch.zeros(2), "max": torch.tensor([1.0, float("nan")])}
+    with pytest.raises(ValueError, match=r"for `action` hold NaN/inf in 'max'"):
+        make_dmpo_pre_post_processors(cfg, stats)
+    stats["action"]["max"] = torch.ones(2)
+    pre, post = make_dmpo_pre_post_processors(cfg, stats)  # complete statistics build the pipelines
+    assert len(pre.steps) == 5 and len(post.steps) == 2
+
+
 def test_checkpoint_with_missing_or_misshaped_weights_raises(tmp_path):
     from safetensors.torch import load_file, save_file
 

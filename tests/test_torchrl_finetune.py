@@ -148,6 +148,68 @@ def test_resume_continues_from_last_checkpoint(tmp_path):
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000001", "000002", "000003", "000004", "last"]
 
 
+def test_resumed_run_repeats_the_uninterrupted_one(tmp_path):
+    """Stopped after iteration 2 and resumed to 4, a run logs exactly the metrics of one that ran 4
+    iterations at once and ends with the same weights (same seed, same options)."""
+    ckpt = _save_tiny_checkpoint(tmp_path / "bc" / "pretrained_model")
+    kw = dict(num_envs=2, env_steps_per_batch=64, minibatch_size=16, num_epochs=2, eval_episodes=2, save_every=2,
+              bc_coeff=0.2)
+    run(_cfg(ckpt, tmp_path / "once", total_env_steps=256, **kw))
+    run(_cfg(ckpt, tmp_path / "twice", total_env_steps=128, **kw))
+    run(_cfg(ckpt, tmp_path / "twice", total_env_steps=256, resume=True, **kw))
+
+    def rows(name):
+        return [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+
+    once, twice = rows("once"), rows("twice")
+    assert [r["iteration"] for r in once] == [r["iteration"] for r in twice] == [0, 1, 2, 3, 4, 4]
+    for a, b in zip(once, twice, strict=True):
+        timing = ("wall_s", "fps")
+        assert {k: v for k, v in a.items() if k not in timing} == {k: v for k, v in b.items() if k not in timing}
+    assert "approx_kl" in once[3] and once[3]["actor_trained"]  # the compared rows include PPO updates
+    wa, wb = (load_file(tmp_path / n / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
+              for n in ("once", "twice"))
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+@pytest.mark.parametrize("field", ["reward", "observation"])
+def test_nan_from_the_env_stops_the_run_before_it_reaches_the_weights(tmp_path, monkeypatch, field):
+    """A NaN reward or an inf observation in iteration 3 is refused naming the key (the reward by the
+    batch check, the observation already by the actor); the checkpoint of iteration 2 (``last``) is
+    intact and finite, and no later one was written."""
+    from torchrl_ext.envs import ToyReachEnv
+    from torchrl_ext.ppo import NonFiniteBatchError
+
+    ckpt = _save_tiny_checkpoint(tmp_path / "bc" / "pretrained_model")
+    calls = {"n": 0}
+    step = ToyReachEnv.step
+
+    def faulty_step(self, action):
+        obs, reward, term, trunc, info = step(self, action)
+        calls["n"] += 1
+        if calls["n"] == 60 + 2 * 64 + 5:  # after the initial evaluation (<= 60 steps), in the third batch
+            if field == "reward":
+                reward = float("nan")
+            else:
+                obs = {"agent_pos": obs["agent_pos"].copy()}
+                obs["agent_pos"][1] = float("inf")
+        return obs, reward, term, trunc, info
+
+    monkeypatch.setattr(ToyReachEnv, "step", faulty_step)
+    error, match = ((NonFiniteBatchError, r"iteration 3: .*NaN/inf values in \('next', 'reward'\)")
+                    if field == "reward" else (ValueError, r"`observation.state` contains 1 NaN/inf values"))
+    out = tmp_path / "out"
+    with pytest.raises(error, match=match):
+        run(_cfg(ckpt, out, num_envs=1, env_steps_per_batch=64, minibatch_size=16, num_epochs=1, eval_episodes=1,
+                 save_every=1, total_env_steps=64 * 5))
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000001", "000002", "last"]
+    weights = load_file(out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
+    assert all(torch.isfinite(v).all() for v in weights.values())
+    state = torch.load(out / "checkpoints" / "last" / "training_state.pt", weights_only=True)
+    assert state["iteration"] == 2
+    assert all(torch.isfinite(v).all() for v in state["loss"].values() if v.is_floating_point())
+
+
 def _one_iteration_run(tmp_path: Path) -> tuple[Path, Path]:
     """A one-iteration fine-tuning run to resume from: ``(checkpoint, output_dir)``."""
     ckpt = _save_tiny_checkpoint(tmp_path / "bc" / "pretrained_model")

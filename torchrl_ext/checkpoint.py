@@ -74,6 +74,9 @@ def load_dmpo_checkpoint(
         FileNotFoundError: no checkpoint at that path / id.
     """
     raw = read_config_json(pretrained)
+    if "type" not in raw:
+        raise ValueError(f"the config.json of {pretrained} has no 'type' field; the checkpoint is damaged "
+                         "(a dmpo checkpoint says \"type\": \"dmpo\")")
     ptype = raw.get("type")
     if ptype != "dmpo":
         raise ValueError(
@@ -125,15 +128,21 @@ def save_training_checkpoint(out_dir: Path, iteration: int, actor, training_stat
         save_file({k: v.detach().contiguous() for k, v in actor.state_dict().items()},
                   str(tmp / "policy" / "model.safetensors"))
     torch.save(training_state, tmp / "training_state.pt")
-    if final.exists():
+    if final.exists():  # the same iteration again (the final save after a periodic one)
+        _point_last_at(ckpt_root, tmp.name)  # `last` is a complete checkpoint at every instant
         shutil.rmtree(final)
     os.replace(tmp, final)
+    _point_last_at(ckpt_root, final.name)
+    return final
+
+
+def _point_last_at(ckpt_root: Path, name: str) -> None:
+    """Atomically make ``checkpoints/last`` a symlink to ``name`` (a sibling folder)."""
     link_tmp = ckpt_root / ".last_tmp"
     if link_tmp.is_symlink() or link_tmp.exists():
         link_tmp.unlink()
-    os.symlink(final.name, link_tmp)
+    os.symlink(name, link_tmp)
     os.replace(link_tmp, ckpt_root / "last")
-    return final
 
 
 def load_training_state(state_file: Path) -> dict[str, Any]:

@@ -251,7 +251,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
 
     from .checkpoint import load_training_state, save_training_checkpoint
     from .envs import executed_env_steps
-    from .ppo import PPOUpdateConfig, episode_stats, evaluate, ppo_update
+    from .ppo import PPOUpdateConfig, check_finite, episode_stats, evaluate, ppo_update
 
     torch.set_num_threads(cfg.torch_threads)
     out_dir = Path(cfg.output_dir)
@@ -300,6 +300,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     update_cfg = PPOUpdateConfig(num_epochs=cfg.num_epochs, minibatch_size=minibatch, target_kl=cfg.target_kl,
                                  max_grad_norm=cfg.max_grad_norm)
     remaining = cfg.total_env_steps - env_steps
+    finite_keys = [env.reward_key, env.action_key, *env.observation_spec.keys(True, True)]
     metrics_file = out_dir / "metrics.jsonl"
     if state is not None and metrics_file.is_file():
         _truncate_metrics(metrics_file, iteration)
@@ -341,6 +342,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
         try:
             for data in collector:
                 iteration += 1
+                check_finite(data, finite_keys, iteration=iteration)
                 steps = executed_env_steps(data)
                 env_steps += steps
                 if cfg.reward_scale != 1.0:
@@ -368,6 +370,12 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
                                                             "loss_critic", "fps") if k in row})
                 if cfg.save_every and iteration % cfg.save_every == 0:
                     save_training_checkpoint(out_dir, iteration, actor, training_state())
+                    # The next batch starts from freshly seeded envs, exactly as a run resumed from this
+                    # checkpoint starts (the simulators' in-flight episodes are not in a checkpoint),
+                    # so a resumed run repeats the uninterrupted one. GAE has already bootstrapped the
+                    # cut episodes from V(next observation), as for a time limit.
+                    env.set_seed(cfg.seed + iteration)
+                    collector.reset()
                 if env_steps >= cfg.total_env_steps:
                     break
         finally:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["PPOUpdateConfig", "episode_stats", "evaluate", "ppo_update"]
+__all__ = ["NonFiniteBatchError", "PPOUpdateConfig", "check_finite", "episode_stats", "evaluate", "ppo_update"]
 
 LOGGED = ("approx_kl", "kl_approx", "clip_fraction", "explained_variance", "loss_critic", "loss_objective",
           "loss_bc", "bc_mse", "entropy", "ESS", "cfm_loss")
@@ -68,6 +68,32 @@ def ppo_update(loss, data: TensorDictBase, buffer, actor_opt, critic_opt, cfg: P
     row: dict[str, float] = {k: sum(v) / len(v) for k, v in stats.items()}
     row.update({"epochs": epochs_done, "early_stop": stopped_early, "actor_trained": train_actor})
     return row
+
+
+class NonFiniteBatchError(ValueError):
+    """A collected batch holds NaN / inf in an observation, the reward or the action."""
+
+
+def check_finite(data: TensorDictBase, keys, *, iteration: int) -> None:
+    """Refuse a collected batch (``[num_envs, steps]``) with NaN / inf in any of ``keys`` (looked up
+    at the root and under ``"next"``), before it reaches GAE or the optimiser: the error names the key,
+    the count and the first env / step, so nothing non-finite ever enters the weights."""
+    for key in keys:
+        for full in (key, ("next", *((key,) if isinstance(key, str) else key))):
+            if full not in data.keys(include_nested=True):
+                continue
+            x = data.get(full)
+            if not x.is_floating_point():
+                continue
+            bad = ~torch.isfinite(x)
+            if bad.any():
+                where = bad.reshape(*data.batch_size, -1).any(-1).nonzero()[0].tolist()
+                raise NonFiniteBatchError(
+                    f"iteration {iteration}: the collected batch holds {int(bad.sum())} NaN/inf values in "
+                    f"{full!r} (first at batch index {where}); the batch was discarded before any update, "
+                    "so the weights and checkpoints/last are as after the previous iteration. Check the "
+                    "environment (a simulator that diverged, a reward that divides by zero) and resume"
+                )
 
 
 def episode_stats(data: TensorDictBase) -> dict[str, float]:
