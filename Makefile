@@ -1,6 +1,7 @@
 # Two entry points (see README): `make demo` runs the end-to-end DMPO job, `make test` the test suite.
 # Both create .venv with Python 3.12 on first use, install system packages when root on Debian, and
-# install this package (editable) with the exact versions in constraints.txt. Re-runs are fast.
+# install this package (editable) with the exact versions in constraints.txt (with uv, pinned there too:
+# the same packages as pip, in a third of the time). Re-runs are fast.
 
 SHELL := /bin/bash
 VENV ?= .venv
@@ -18,8 +19,8 @@ install: $(STAMP)
 $(STAMP): pyproject.toml constraints.txt scripts/install_system_deps.sh
 	@scripts/install_system_deps.sh
 	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
-	$(VENV)/bin/python -m pip install -q --upgrade pip
-	$(VENV)/bin/python -m pip install -q -c constraints.txt -e '.[dev]'
+	$(VENV)/bin/python -m pip install -q -c constraints.txt uv
+	$(VENV)/bin/uv pip install --python $(VENV)/bin/python -q -c constraints.txt -e '.[dev]'
 	@touch $@
 
 system-deps:
@@ -30,10 +31,10 @@ lint: $(STAMP)
 
 ## The test command: unit + integration tests (real lerobot-train / lerobot-eval / simulators), no slow ones.
 test: $(STAMP) lint
-	$(VENV)/bin/python -m pytest -m "not slow" -q -p no:cacheprovider tests
+	$(VENV)/bin/python -m pytest -m "not slow" -q -p no:cacheprovider -n 2 --dist loadfile --no-loadscope-reorder tests
 
 test-all: $(STAMP)
-	$(VENV)/bin/python -m pytest -q -p no:cacheprovider tests
+	$(VENV)/bin/python -m pytest -q -p no:cacheprovider -n 2 --dist loadfile --no-loadscope-reorder tests
 
 ## The main job: demos -> lerobot-train (BC) -> TorchRL PPO fine-tuning -> lerobot-eval -> report.
 DEMO_ARGS ?=

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# System packages the simulators need on a headless CPU machine (DESIGN.md §6):
+# System packages the simulators need on a headless CPU machine (README: "Tested versions"):
 #  - a Vulkan driver SAPIEN accepts (ManiSkill3 on CPU): Mesa >= 25 lavapipe, from bookworm-backports on Debian 12;
 #  - EGL + Mesa DRI for MuJoCo offscreen rendering (gymnasium-robotics images and videos);
 #  - FFmpeg shared libraries, which torchcodec (LeRobot's video decoder) loads at import.

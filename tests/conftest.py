@@ -25,6 +25,30 @@ TEST_ENV = {
 torch.set_num_threads(1)
 
 
+# The longest files (measured: minutes each) start first, so the two xdist workers finish together
+# (`make test` runs `pytest -n 2 --dist loadfile --no-loadscope-reorder`: files in this order).
+_LONGEST_FIRST = ("test_demo.py", "test_multimodal.py", "test_lerobot_eval.py", "test_torchrl_algos.py",
+                  "test_lerobot_train.py", "test_torchrl_finetune.py", "test_benchmark_smoke.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order within a file kept
+
+
+@pytest.fixture(autouse=True)
+def _seeded():
+    """Every test starts from the same global RNG states (torch, numpy, random), whatever ran before
+    it in this process (the suite runs in two pytest-xdist workers, so that order varies). Envs are
+    seeded explicitly in the tests (``env.set_seed``): an unseeded gymnasium reset draws OS entropy."""
+    import random
+
+    random.seed(0)
+    np.random.seed(0)
+    torch.manual_seed(0)
+    yield
+
+
 def write_reach_dataset(root: Path, *, n_episodes: int = 12, length: int = 40, image_size: int | None = None,
                         seed: int = 0) -> Path:
     """A 2-D point-reaching dataset: the expert moves towards one of two goals (chosen per episode).

@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from conftest import TEST_ENV
 
 SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "benchmarks" / "latency.py"
@@ -97,6 +98,7 @@ def test_one_step_gap_study_runs_and_reports_every_sampler_count(tmp_path):
         assert all(math.isfinite(r[f"err_{k}"]) and r[f"err_{k}"] > 0 for k in (1, 2, 4))
 
 
+@pytest.mark.slow  # two minutes of CLI start-ups; the demo test runs the same record -> train -> eval chain
 def test_bc_study_trains_evaluates_one_and_four_steps_on_held_out_seeds(tmp_path):
     script = SCRIPT.parent / "bc_study.py"
     cmd = [sys.executable, str(script), "--task", "FetchReach-v4", "--demos", "2", "--steps", "4", "--batch-size", "8",

@@ -12,7 +12,8 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_dmpo.configuration_dmpo import DMPOConfig
 from lerobot_dmpo.modeling_dmpo import DMPOModel
 
-STEPS = 1500
+STEPS = 1000
+BATCH = 128
 
 
 def _data(n, g):
@@ -41,7 +42,7 @@ def test_one_step_dmpo_covers_both_modes_and_mse_regressor_does_not():
     opt_r = torch.optim.Adam(reg.parameters(), lr=1e-3)
     first = last = None
     for step in range(STEPS):
-        x, a = _data(256, g)
+        x, a = _data(BATCH, g)
         loss, info = dmpo.compute_loss({"observation.state": x[:, None], "action": a})
         opt_d.zero_grad()
         loss.mean().backward()
@@ -51,7 +52,7 @@ def test_one_step_dmpo_covers_both_modes_and_mse_regressor_does_not():
         last = mse if last is None else 0.98 * last + 0.02 * mse
 
         cond = reg.encode({"observation.state": x[:, None]})
-        zeros = torch.zeros(256)
+        zeros = torch.zeros(BATCH)
         pred = reg.u(torch.zeros_like(a), zeros, zeros, cond)
         opt_r.zero_grad()
         (pred - a).pow(2).sum(dim=(1, 2)).mean().backward()

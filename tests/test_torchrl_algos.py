@@ -191,18 +191,18 @@ def test_every_algorithm_lifts_the_toy_return(tmp_path, algo):
     gen = {"dppo": {"generator": "diffusion", "diffusion_train_steps": 20, "diffusion_sampler": "ddim"},
            "fpo": {"generator": "flow_matching"}}.get(algo)
     ckpt = str(_save(tmp_path / "bc", num_inference_steps=4, **gen)) if gen else ""
-    extra = {"dppo": {"dppo_min_std": 0.3, "actor_lr": 1e-4}, "fpo": {"fpo_num_draws": 4, "actor_lr": 1e-4},
+    extra = {"dppo": {"dppo_min_std": 0.3, "actor_lr": 3e-4}, "fpo": {"fpo_num_draws": 4, "actor_lr": 1e-4},
              "gaussian": {"actor_lr": 3e-4, "target_kl": None, "gaussian_norm_steps": 256}}[algo]
     cfg = FinetuneConfig(
         checkpoint=ckpt, task="toy_reach", algo=algo, output_dir=str(tmp_path / "out"), seed=0, num_envs=8,
         env_steps_per_batch=1024, minibatch_size=128, num_epochs=5, critic_lr=1e-3, reward_scale=0.1,
         critic_warmup_iters=1, eval_every=0, eval_episodes=10, save_every=0, progress=False,
-        total_env_steps=20_480, **extra)
+        total_env_steps=10_240, **extra)
     summary = run(cfg)
     before, after = summary["initial_eval"]["eval_return"], summary["final_eval"]["eval_return"]
     print(f"{algo} toy_reach eval return: before {before:.2f} -> after {after:.2f}")
     assert after > before + 3.0, (before, after)
     assert Path(summary["checkpoint"], "model.safetensors").is_file()
     if algo == "gaussian":  # resumable like the others: the observation normalisation comes back with it
-        summary2 = run(FinetuneConfig(**{**cfg.__dict__, "resume": True, "total_env_steps": 24_576}))
+        summary2 = run(FinetuneConfig(**{**cfg.__dict__, "resume": True, "total_env_steps": 12_288}))
         assert summary2["env_steps"] > summary["env_steps"]

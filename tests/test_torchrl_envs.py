@@ -85,6 +85,8 @@ def test_success_terminates_and_time_limit():
     assert out["is_success"].item() and out["terminated"].item() and out["done"].item()
     # time limit from the builder (env steps): 5 env steps = 3 decisions of 2 (last one cut short)
     env2 = make_dmpo_env(task_env_factory("toy_reach", max_episode_steps=5), actor)
+    env2.set_seed(0)
+    torch.manual_seed(0)
     ro = env2.rollout(10, actor)
     assert ro.shape[-1] == 3 and ro["next", "truncated"][-1].item() and not ro["next", "terminated"].any()
 
@@ -130,6 +132,7 @@ def test_parallel_env_and_collector():
 
     actor = _actor()
     env = make_dmpo_env("toy_reach", actor, num_envs=2, parallel=True)
+    env.set_seed(0)
     try:
         collector = Collector(env, actor, frames_per_batch=8, total_frames=8)
         data = next(iter(collector))
@@ -156,6 +159,7 @@ def test_fetch_reach_matches_lerobot_observation():
     raw, _ = raw_env.reset(seed=3)
     expected = preprocess_observation({"agent_pos": raw["agent_pos"][None]})["observation.state"][0] / 3.0
     torch.testing.assert_close(td["observation.state"], expected)
+    torch.manual_seed(0)
     ro = env.rollout(3, actor)
     assert ro["next", "is_success"].dtype == torch.bool
     raw_env.close()
@@ -179,9 +183,11 @@ def test_fetch_reach_pixels_policy_gets_images():
     one = {"min": -torch.ones(13), "max": torch.ones(13)}
     pre, post = make_dmpo_pre_post_processors(cfg, {"observation.state": one,
                                                     "action": {"min": -torch.ones(4), "max": torch.ones(4)}})
+    torch.manual_seed(0)
     actor = DMPOActor(DMPOPolicy(cfg), preprocessor=pre, postprocessor=post)
     env = make_dmpo_env("FetchReach-v4", actor)
-    ro = env.rollout(2, actor)
+    env.set_seed(0)  # seeded, and two steps whatever happens: a random start can end an episode at once
+    ro = env.rollout(2, actor, break_when_any_done=False)
     img = ro["observation.images.front"]
     assert img.shape == (2, 3, 32, 32) and img.dtype == torch.float32 and 0 <= img.min() and img.max() <= 1
     env.close()
@@ -198,6 +204,8 @@ def test_maniskill_pick_cube_state():
     base.close()
     actor = _actor(spec.state_dim, spec.action_dim)
     env = make_dmpo_env("PickCube-v1", actor, max_episode_steps=6)
+    env.set_seed(0)
+    torch.manual_seed(0)
     ro = env.rollout(10, actor)
     assert ro.shape[-1] == 3 and ro["next", "truncated"][-1].item()
     assert ro["observation.state"].shape == (3, spec.state_dim)

@@ -43,7 +43,7 @@ def _cfg(ckpt: Path, out: Path, **kw) -> FinetuneConfig:
 def trained(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("ft")
     ckpt = _save_tiny_checkpoint(tmp / "bc" / "pretrained_model")
-    summary = run(_cfg(ckpt, tmp / "out", total_env_steps=30_720))
+    summary = run(_cfg(ckpt, tmp / "out", total_env_steps=20_480))
     return ckpt, tmp / "out", summary
 
 

@@ -1,4 +1,4 @@
-"""Evidence for issue 4 §5: PPO fine-tuning lifts an imperfect BC policy; Gaussian PPO from scratch beside it.
+"""Evidence: PPO fine-tuning lifts an imperfect BC policy; Gaussian PPO from scratch beside it.
 
 One run, all with the real command-line tools of the package and of LeRobot:
 
