@@ -162,11 +162,28 @@ def write_report(results: dict, out: Path) -> str:
         lines.append(f"| {e['env_steps']} | {100 * e['eval_success']:.0f}% | {100 * e['eval_sampled_success']:.0f}% |")
     text = "\n".join(lines) + "\n"
     (out / "long_run.md").write_text(text)
-    series = {"1 step": ([curve[f"{s}_k1"]["step"] for s in steps if f"{s}_k1" in curve],
-                         [100 * curve[f"{s}_k1"]["successes"] / curve[f"{s}_k1"]["episodes"]
-                          for s in steps if f"{s}_k1" in curve])}
-    reporting.plot_curves(out / "long_run.png", series, xlabel="lerobot-train steps",
-                          ylabel="held-out success (%)", title=f"{TASK}: DMPO defaults, BC learning curve")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
+    for k, marker in ((1, "o"), (4, "s")):
+        pts = [curve[f"{s}_k{k}"] for s in steps if f"{s}_k{k}" in curve]
+        if not pts:
+            continue
+        x = [c["step"] for c in pts]
+        y = [100 * c["successes"] / c["episodes"] for c in pts]
+        err = [[v - 100 * c["ci"][0] for v, c in zip(y, pts, strict=True)],
+               [100 * c["ci"][1] - v for v, c in zip(y, pts, strict=True)]]
+        ax.errorbar(x, y, yerr=err, marker=marker, capsize=3, label=f"{k} step{'s' if k > 1 else ''}")
+    ax.set(xlabel="lerobot-train steps (batch 64)", ylabel="held-out success (%, Wilson 95% CI)", ylim=(0, 100),
+           title=f"{TASK}: DMPO defaults, BC learning curve")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "long_run.png")
+    plt.close(fig)
     return text
 
 
