@@ -58,12 +58,7 @@ def _finetune_cmd(ckpt: Path, out: Path, iters: int) -> list[str]:
 
 
 def _run(cmd: list[str], log: Path) -> None:
-    with open(log, "ab") as f:
-        f.write(("$ " + " ".join(cmd) + "\n").encode())
-        f.flush()
-        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=reporting.cli_env(1)).returncode
-    if rc != 0:
-        raise RuntimeError(f"{cmd[0]} failed ({rc}); see {log}")
+    reporting.run_logged(cmd, log, threads=1, verbose=False)
 
 
 def _run_and_kill(cmd: list[str], log: Path, last: Path, target: str, timeout: float = 900) -> float:

@@ -41,6 +41,7 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey, unravel_key
 from torch import Tensor, nn
+from torchrl.modules import MLP
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import ValueEstimators, _vmap_func, dispatch_value_estimator
 
@@ -50,22 +51,15 @@ __all__ = ["BestOfKActor", "MeanFlowQLoss", "make_dmpo_qvalue"]
 
 
 class _QNetwork(nn.Module):
-    """``Q(obs..., action)``: an MLP on the flattened state observations and executed action rows."""
+    """``Q(obs..., action)``: ``mlp`` on the flattened state observations and executed action rows."""
 
-    def __init__(self, in_dim: int, hidden_sizes=(256, 256)):
+    def __init__(self, mlp: nn.Module):
         super().__init__()
-        layers, d = [], in_dim
-        for h in hidden_sizes:
-            layers += [nn.Linear(d, h), nn.ReLU()]
-            d = h
-        layers.append(nn.Linear(d, 1))
-        self.net = nn.Sequential(*layers)
+        self.mlp = mlp
 
     def forward(self, *inputs: Tensor) -> Tensor:
-        action = inputs[-1]
-        batch = action.shape[:-2]
-        x = torch.cat([t.reshape(*batch, -1) for t in inputs], -1)
-        return self.net(x)
+        batch = inputs[-1].shape[:-2]  # the action rows (n, A) end the inputs
+        return self.mlp(torch.cat([t.reshape(*batch, -1) for t in inputs], -1))
 
 
 def make_dmpo_qvalue(actor: DMPOActor, *, hidden_sizes=(256, 256), action_key: NestedKey = "action",
@@ -76,8 +70,8 @@ def make_dmpo_qvalue(actor: DMPOActor, *, hidden_sizes=(256, 256), action_key: N
         raise ValueError(f"make_dmpo_qvalue takes state observations only; the policy sees {list(cfg.image_features)}")
     obs_dim = sum(int(cfg.input_features[k].shape[0]) * cfg.n_obs_steps for k in actor._model_keys)
     in_dim = obs_dim + actor.n_action_steps * actor.action_dim
-    return TensorDictModule(_QNetwork(in_dim, hidden_sizes), in_keys=[*actor.observation_keys, action_key],
-                            out_keys=[value_key])
+    net = _QNetwork(MLP(in_features=in_dim, out_features=1, num_cells=list(hidden_sizes), activation_class=nn.ReLU))
+    return TensorDictModule(net, in_keys=[*actor.observation_keys, action_key], out_keys=[value_key])
 
 
 class MeanFlowQLoss(LossModule):
@@ -169,10 +163,7 @@ class MeanFlowQLoss(LossModule):
         if self._value_estimator is not None:
             self._value_estimator.set_keys(value=self.tensor_keys.value, reward=self.tensor_keys.reward,
                                            done=self.tensor_keys.done, terminated=self.tensor_keys.terminated)
-        self._set_in_keys()
 
-    def _set_in_keys(self) -> None:
-        pass  # in_keys is a property computed from the current keys
 
     def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams):
         value_type, hp = self._prepare_value_estimator_kwargs(value_type, **hyperparams)
@@ -206,11 +197,12 @@ class MeanFlowQLoss(LossModule):
         return self.qvalue_vmap(td, params).get(self.tensor_keys.value).squeeze(-1)
 
     def best_of_k(self, obs_td: TensorDictBase, *, target: bool = True, generator: torch.Generator | None = None,
-                  aggregation: str | None = None) -> tuple[Tensor, Tensor, Tensor]:
+                  aggregation: str | None = None, num_candidates: int | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """Value-guided best-of-K at ``obs_td`` (batch ``[B]``): returns the chosen executed rows ``(B, n, A)``,
         its value ``(B,)`` and the candidates' values ``(K, B)`` (``agg`` over the critics: the target
-        critics with ``target=True``, ``aggregation`` default ``q_aggregation``)."""
-        actor, k = self.actor_network, self.num_candidates
+        critics with ``target=True``, ``aggregation`` default ``q_aggregation``; ``K`` default
+        ``num_candidates`` of the loss)."""
+        actor, k = self.actor_network, num_candidates or self.num_candidates
         batch = obs_td.batch_size
         n = batch.numel()
         noise = torch.randn((k * n, actor.horizon, actor.action_dim), generator=generator)
@@ -221,10 +213,9 @@ class MeanFlowQLoss(LossModule):
         q = self._q(rep, rows, params).reshape(-1, k, n)
         agg = aggregation or self.q_aggregation
         q = q.min(0).values if agg == "min" else q.mean(0)
-        best = q.argmax(0)
-        rows = rows.reshape(k, n, *rows.shape[1:])
-        chosen = rows[best, torch.arange(n)]
-        return (chosen.reshape(*batch, *chosen.shape[1:]), q.max(0).values.reshape(batch), q.reshape(k, *batch))
+        best, idx = q.argmax(0), torch.arange(n)
+        chosen = rows.reshape(k, n, *rows.shape[1:])[best, idx]
+        return chosen.reshape(*batch, *chosen.shape[1:]), q[best, idx].reshape(batch), q.reshape(k, *batch)
 
     def mfi_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict[str, Tensor]]:
         """Per-sample MeanFlow identity loss ``(B,)`` of the actor on the dataset chunk (``chunk`` key)."""
@@ -303,11 +294,6 @@ class BestOfKActor(TensorDictModuleBase):
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         loss = self.__dict__["loss"]
-        k = loss.num_candidates
-        loss.num_candidates = self.num_candidates
-        try:
-            rows, _, _ = loss.best_of_k(tensordict, target=False, aggregation="mean")
-        finally:
-            loss.num_candidates = k
+        rows, _, _ = loss.best_of_k(tensordict, target=False, aggregation="mean", num_candidates=self.num_candidates)
         tensordict.set(loss.tensor_keys.action, rows)
         return tensordict
