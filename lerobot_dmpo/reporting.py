@@ -188,11 +188,23 @@ def cli_env(threads: int, *, progress: bool = False) -> dict[str, str]:
     return env
 
 
+CPU_SECONDS_TAG = "[run_logged] cpu_seconds:"
+
+
+def cpu_seconds(log_text: str) -> float | None:
+    """CPU seconds (user + system) of a command run by :func:`run_logged`, from its log."""
+    for line in reversed(log_text.splitlines()):
+        if line.startswith(CPU_SECONDS_TAG):
+            return float(line.split()[-1])
+    return None
+
+
 def run_logged(cmd: list[str], log: str | os.PathLike, *, threads: int, echo: bool = False,
                verbose: bool = True) -> float:
     """Run ``cmd`` (a console script of this venv, or any command) with its output in ``log``, also on
     stdout when ``echo``; returns the wall time in seconds and raises ``RuntimeError`` with the log's
-    last lines when the command fails. ``verbose`` prints the command and its time."""
+    last lines when the command fails. ``verbose`` prints the command and its time. Without ``echo`` the
+    log ends with the command's CPU seconds (user + system, read back by :func:`cpu_seconds`)."""
     log = Path(log)
     log.parent.mkdir(parents=True, exist_ok=True)
     exe = Path(sys.executable).parent / cmd[0]
@@ -212,7 +224,10 @@ def run_logged(cmd: list[str], log: str | os.PathLike, *, threads: int, echo: bo
                     f.write(chunk)
             rc = proc.returncode
         else:
-            rc = subprocess.run(full, env=cli_env(threads), stdout=f, stderr=subprocess.STDOUT).returncode
+            proc = subprocess.Popen(full, env=cli_env(threads), stdout=f, stderr=subprocess.STDOUT)
+            _, status, usage = os.wait4(proc.pid, 0)  # this child's own CPU time (threads run side by side)
+            proc.returncode = rc = os.waitstatus_to_exitcode(status)
+            f.write(f"\n{CPU_SECONDS_TAG} {usage.ru_utime + usage.ru_stime:.1f}\n".encode())
     seconds = time.perf_counter() - t0
     if rc != 0:
         tail = "".join(log.read_text(errors="replace").splitlines(keepends=True)[-30:])

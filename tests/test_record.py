@@ -233,3 +233,39 @@ def test_ctrl_c_of_the_cli_leaves_no_dataset(tmp_path):
     assert proc.returncode == 130, err[-3000:]
     assert "no dataset was written" in err
     assert not root.exists() and not _leftovers(root)
+
+
+def test_mixed_quality_dataset_has_the_stated_fractions(tmp_path):
+    """Offline-RL data: exact counts per kind, the sparse reward, the kind stored per frame."""
+    root = tmp_path / "mixed"
+    rc = main([f"--task={TASK}", f"--root={root}", "--n_episodes=10", f"--seed={SEED}", "--progress=false",
+               "--quality_mix=expert=0.5,noisy=0.3,random=0.2", "--noise_std=0.5", "--reward=sparse"])
+    assert rc == 0
+    side = json.loads((root / "meta" / SIDECAR_NAME).read_text())
+    kinds = [e["quality"] for e in side["episodes"]]
+    assert {k: kinds.count(k) for k in record_mod.QUALITIES} == {"expert": 5, "noisy": 3, "random": 2}
+    assert kinds != sorted(kinds, key=record_mod.QUALITIES.index)  # shuffled, not in blocks
+    df = _data_frame(root)
+    for ep in side["episodes"]:
+        rows = df[df["episode_index"] == ep["episode_index"]]
+        assert len(rows) == ep["length"]
+        assert set(np.stack(rows["episode_quality"]).ravel()) == {record_mod.QUALITIES.index(ep["quality"])}
+    reward = np.stack(df["next.reward"]).ravel()
+    success = np.stack(df["next.success"]).ravel()
+    np.testing.assert_array_equal(reward, success.astype(np.float32))  # sparse: 1 exactly on success
+    rates = side["success_rate_per_quality"]
+    assert rates["expert"] == 1.0 and rates["random"] == 0.0  # the scripted expert never fails here
+    assert _load(root, "local/mixed").num_episodes == 10
+
+
+def test_mixed_quality_bad_input_names_the_field(tmp_path, capsys):
+    for mix, msg in (("expert=0.5,noisy=0.2", "sum to 1"), ("expert=0.5,great=0.5", "great"),
+                     ("expert=half,noisy=0.5", "half")):
+        assert main([f"--task={TASK}", f"--root={tmp_path / 'x'}", f"--quality_mix={mix}"]) == 2
+        err = capsys.readouterr().err
+        assert "quality_mix" in err and msg in err
+    with pytest.raises(ValueError, match="only_success"):
+        record_dataset(TASK, tmp_path / "y", 4, quality_mix="expert=0.5,random=0.5", only_success=True)
+    assert main([f"--task={TASK}", f"--root={tmp_path / 'z'}", "--reward=dense"]) == 2
+    assert "--reward" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()

@@ -63,7 +63,8 @@ def train(args, name: str, data: Path, out: Path, steps: int, train_seed: int) -
                                 threads=1, extra_args=VARIANTS[name])
     text = log.read_text(errors="replace")
     rows = reporting.parse_train_log(text)
-    return {"checkpoint": str(ckpt), "train_rows": rows, "train_wall_s": _train_seconds(text)}
+    return {"checkpoint": str(ckpt), "train_rows": rows, "train_wall_s": _train_seconds(text),
+            "train_cpu_s": reporting.cpu_seconds(text)}
 
 
 def _train_seconds(text: str) -> float | None:
@@ -94,7 +95,7 @@ def evaluate(args, data: Path, ckpt: str, out_dir: Path, steps: int) -> dict:
 def run_variant(args, name: str, data: Path, out: Path, steps: int, train_seed: int) -> dict:
     tr = train(args, name, data, out, steps, train_seed)
     res = {"variant": name, "train_steps": steps, "train_seed": train_seed, "overrides": VARIANTS[name],
-           "train_wall_s": tr["train_wall_s"]}
+           "train_wall_s": tr["train_wall_s"], "train_cpu_s": tr["train_cpu_s"]}
     for k in (1, 4):
         res[f"{k}-step"] = evaluate(args, data, tr["checkpoint"], out / f"eval_{_tag(name, steps, train_seed)}_k{k}", k)
     last = tr["train_rows"][-1] if tr["train_rows"] else {}
@@ -112,16 +113,19 @@ def write(out: Path, args, results: list[dict]) -> None:
         f"# BC study on {args.task}: {args.demos} demonstrations (env seeds {args.seed}-{args.seed + args.demos - 1}), "
         f"batch {args.batch_size}, `lerobot-eval` over {n} held-out episodes per cell "
         f"(env seeds {reporting.held_out_seed(args.seed)}-{reporting.held_out_seed(args.seed) + n - 1}), "
-        "95% Wilson intervals", "",
-        "| variant | overrides | train steps | train seed | train wall | 1 step | 4 steps (same checkpoint) | 4 - 1 (points) |",
-        "|---|---|---:|---:|---:|---|---|---:|",
+        "95% Wilson intervals. Train wall: elapsed time (other jobs may have shared the two cores); train CPU: "
+        "user + system CPU time of the lerobot-train process (one torch thread; '-' where not recorded).", "",
+        "| variant | overrides | train steps | train seed | train wall | train CPU | 1 step | 4 steps (same checkpoint) "
+        "| 4 - 1 (points) |",
+        "|---|---|---:|---:|---:|---:|---|---|---:|",
     ]
     for r in results:
         one, four = r["1-step"], r["4-step"]
         cell = [f"{e['success_rate']:.0%} [{e['ci95'][0]:.0%}, {e['ci95'][1]:.0%}]" for e in (one, four)]
         wall = f"{r['train_wall_s'] / 60:.1f} min" if r.get("train_wall_s") else "-"
+        cpu = f"{r['train_cpu_s'] / 60:.1f} min" if r.get("train_cpu_s") else "-"
         lines.append(f"| {r['variant']} | {' '.join(r['overrides']) or '(defaults)'} | {r['train_steps']} | "
-                     f"{r.get('train_seed', 0)} | {wall} | {cell[0]} | {cell[1]} | "
+                     f"{r.get('train_seed', 0)} | {wall} | {cpu} | {cell[0]} | {cell[1]} | "
                      f"{100 * (four['success_rate'] - one['success_rate']):+.0f} |")
     lines += ["", "Pooled over training seeds (all episodes of a variant and budget together):", "",
               "| variant | train steps | seeds | episodes | 1 step | 4 steps | 4 - 1 (points) |",

@@ -16,8 +16,18 @@ feature                        dtype       shape               content
 ``next.done``                  bool        ``(1,)``            terminated or truncated after the step
 ``next.success``               bool        ``(1,)``            ``info["is_success"]`` after the step
 ``episode_strategy``           int64       ``(1,)``            index into the expert's ``strategies``
+``episode_quality``            int64       ``(1,)``            index into ``QUALITIES`` (only with ``quality_mix``)
 ``task`` (per frame)           string                          ``TaskSpec.description``
 =============================  ==========  ==================  ===========================================
+
+Mixed-quality data (``quality_mix``, for offline RL): each attempted episode is played by one of
+``QUALITIES``: ``expert`` (the scripted expert), ``noisy`` (the expert's action plus Gaussian noise of
+std ``noise_std``, clipped to ``[-1, 1]``) or ``random`` (uniform actions in ``[-1, 1]``, which almost
+always fail). The fractions are exact: ``round(fraction * n_episodes)`` episodes of each kind (the
+remainder to the largest), in an order shuffled with ``default_rng([seed, 1])``; the noise of episode
+``i`` comes from ``default_rng([seed, i, 1])``. ``reward="sparse"`` stores ``next.reward`` = 1.0 on the
+step that succeeds and 0.0 otherwise (the task envs end an episode on success), instead of the env's
+own reward. Success is recorded per episode and per kind in ``meta/dmpo_record.json``.
 
 Cameras are stored as ``"image"`` (PNG inside the parquet files) by default: for the small images
 used here that decodes faster on CPU than seeking in MP4 videos; ``use_videos=True`` / ``--video``
@@ -47,6 +57,8 @@ import numpy as np
 from .tasks import OBS_TYPES, TaskSpec, get_task, list_tasks
 
 SIDECAR_NAME = "dmpo_record.json"  # under <root>/meta/
+QUALITIES = ("expert", "noisy", "random")  # who plays an episode of a mixed-quality dataset
+REWARDS = ("env", "sparse")
 
 
 @dataclass
@@ -60,6 +72,42 @@ class EpisodeRecord:
     length: int
     kept: bool
     episode_index: int | None  # index in the dataset (None when dropped by only_success)
+    quality: str = "expert"  # one of QUALITIES
+
+
+def parse_quality_mix(text: str, n_episodes: int) -> dict[str, int]:
+    """``"expert=0.5,noisy=0.3,random=0.2"`` -> episodes per kind, summing to ``n_episodes``.
+
+    Raises ``ValueError`` naming ``quality_mix`` for an unknown kind, a bad number, a negative
+    fraction, or fractions that do not sum to 1."""
+    fractions: dict[str, float] = {}
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        name, eq, value = part.partition("=")
+        name = name.strip()
+        if name not in QUALITIES or not eq:
+            raise ValueError(f"quality_mix: {part!r} is not <kind>=<fraction> with kind one of {list(QUALITIES)}")
+        try:
+            fractions[name] = float(value)
+        except ValueError:
+            raise ValueError(f"quality_mix: {value!r} (for {name}) is not a number") from None
+        if not 0.0 <= fractions[name] <= 1.0:
+            raise ValueError(f"quality_mix: the fraction of {name} must be in [0, 1], got {fractions[name]}")
+    if not fractions or abs(sum(fractions.values()) - 1.0) > 1e-6:
+        raise ValueError(f"quality_mix: the fractions must sum to 1, got {text!r} (sum {sum(fractions.values()):g})")
+    counts = {k: int(round(f * n_episodes)) for k, f in fractions.items()}
+    largest = max(fractions, key=fractions.get)
+    counts[largest] += n_episodes - sum(counts.values())
+    if counts[largest] < 0:
+        raise ValueError(f"quality_mix: {text!r} cannot be split over {n_episodes} episodes")
+    return {k: counts.get(k, 0) for k in QUALITIES}
+
+
+def episode_qualities(counts: dict[str, int], seed: int) -> list[str]:
+    """The kind of every attempted episode: the counts of :func:`parse_quality_mix`, shuffled with
+    ``default_rng([seed, 1])``."""
+    kinds = [k for k in QUALITIES for _ in range(counts[k])]
+    order = np.random.default_rng([seed, 1]).permutation(len(kinds))
+    return [kinds[j] for j in order]
 
 
 @dataclass
@@ -78,20 +126,27 @@ class RecordReport:
     seconds: float  # wall-clock, env creation and finalize included
     frames_per_second: float  # env steps (kept or not) per second of the episode loop (sim + expert + writing)
     episodes: list[EpisodeRecord] = field(default_factory=list)
+    success_rate_per_quality: dict[str, float] | None = None  # mixed-quality data only
 
     def summary(self) -> str:
         per = ", ".join(
             f"{s}: {rate:.0%} of {self.episodes_per_strategy[s]}" if rate is not None else f"{s}: - of 0"
             for s, rate in self.success_rate_per_strategy.items()
         )
+        if self.success_rate_per_quality:
+            counts = Counter(e.quality for e in self.episodes)
+            per += "; by quality: " + ", ".join(f"{q} {rate:.0%} of {counts[q]}"
+                                                for q, rate in self.success_rate_per_quality.items())
+        who = "success" if self.success_rate_per_quality else "expert success"
         return (
-            f"{self.task}: expert success {self.success_rate:.1%} over {self.n_episodes} episodes ({per}); "
+            f"{self.task}: {who} {self.success_rate:.1%} over {self.n_episodes} episodes ({per}); "
             f"kept {self.n_kept} episodes / {self.n_frames} frames in {self.root} "
             f"({self.seconds:.1f} s, {self.frames_per_second:.0f} frames/s)"
         )
 
 
-def dataset_features(spec: TaskSpec, obs_type: str = "state", image_size: int = 64, use_videos: bool = False) -> dict:
+def dataset_features(spec: TaskSpec, obs_type: str = "state", image_size: int = 64, use_videos: bool = False,
+                     mixed_quality: bool = False) -> dict:
     """LeRobotDataset ``features`` written by :func:`record_dataset` for ``spec``."""
     feats: dict[str, dict[str, Any]] = {
         "observation.state": {"dtype": "float32", "shape": (spec.state_dim,), "names": None},
@@ -108,6 +163,8 @@ def dataset_features(spec: TaskSpec, obs_type: str = "state", image_size: int = 
     feats["next.done"] = {"dtype": "bool", "shape": (1,), "names": None}
     feats["next.success"] = {"dtype": "bool", "shape": (1,), "names": None}
     feats["episode_strategy"] = {"dtype": "int64", "shape": (1,), "names": None}
+    if mixed_quality:
+        feats["episode_quality"] = {"dtype": "int64", "shape": (1,), "names": None}
     return feats
 
 
@@ -126,7 +183,7 @@ def _check_args(spec: TaskSpec, obs_type: str, image_size: int, n_episodes: int,
 
 
 def _frame(obs: dict[str, Any], action: np.ndarray, reward: float, done: bool, success: bool,
-           strategy_index: int, cameras: tuple[str, ...], task: str) -> dict[str, Any]:
+           strategy_index: int, cameras: tuple[str, ...], task: str, quality_index: int | None = None) -> dict[str, Any]:
     frame: dict[str, Any] = {"observation.state": np.asarray(obs["agent_pos"], dtype=np.float32)}
     for cam in cameras:
         frame[f"observation.images.{cam}"] = np.asarray(obs["pixels"][cam], dtype=np.uint8)
@@ -135,6 +192,8 @@ def _frame(obs: dict[str, Any], action: np.ndarray, reward: float, done: bool, s
     frame["next.done"] = np.array([done], dtype=bool)
     frame["next.success"] = np.array([success], dtype=bool)
     frame["episode_strategy"] = np.array([strategy_index], dtype=np.int64)
+    if quality_index is not None:
+        frame["episode_quality"] = np.array([quality_index], dtype=np.int64)
     frame["task"] = task
     return frame
 
@@ -153,6 +212,9 @@ def record_dataset(
     strategy: str | None = None,
     max_episode_steps: int | None = None,
     progress: bool = True,
+    quality_mix: str | None = None,
+    noise_std: float = 0.3,
+    reward: str = "env",
 ) -> RecordReport:
     """Roll out ``task``'s scripted expert ``n_episodes`` times and write a LeRobotDataset at ``root``.
 
@@ -170,6 +232,9 @@ def record_dataset(
         strategy: force one expert strategy (default: drawn uniformly per episode).
         max_episode_steps: episode time limit (default: the task's).
         progress: show a tqdm progress bar and print the summary.
+        quality_mix: mixed-quality data, e.g. ``"expert=0.5,noisy=0.3,random=0.2"`` (module docstring).
+        noise_std: std of the action noise of ``noisy`` episodes.
+        reward: ``"env"`` (the env's reward) or ``"sparse"`` (1.0 on the successful step, else 0.0).
 
     Returns:
         A :class:`RecordReport` (expert success rate overall and per strategy, episodes kept, ...).
@@ -184,6 +249,13 @@ def record_dataset(
     spec = get_task(task)
     expert = spec.make_expert()
     _check_args(spec, obs_type, image_size, n_episodes, strategy, tuple(expert.strategies))
+    if reward not in REWARDS:
+        raise ValueError(f"reward {reward!r} is unknown; choose one of {list(REWARDS)}")
+    if not noise_std >= 0.0:
+        raise ValueError(f"noise_std must be >= 0, got {noise_std}")
+    if quality_mix and only_success:
+        raise ValueError("quality_mix records failed episodes on purpose; it cannot be combined with only_success")
+    qualities = episode_qualities(parse_quality_mix(quality_mix, n_episodes), seed) if quality_mix else None
     root = Path(root).expanduser().absolute()
     if root.exists():
         raise FileExistsError(
@@ -209,7 +281,7 @@ def record_dataset(
         dataset = LeRobotDataset.create(
             repo_id=repo_id,
             fps=spec.fps,
-            features=dataset_features(spec, obs_type, image_size, use_videos),
+            features=dataset_features(spec, obs_type, image_size, use_videos, mixed_quality=qualities is not None),
             root=tmp_root,
             use_videos=use_videos,
         )
@@ -220,16 +292,24 @@ def record_dataset(
             obs, _ = env.reset(seed=seed + i)
             chosen = expert.reset(env, np.random.default_rng([seed, i]), strategy=strategy)
             s_idx = strategies.index(chosen)
+            quality = qualities[i] if qualities is not None else "expert"
+            q_idx = QUALITIES.index(quality) if qualities is not None else None
+            noise_rng = np.random.default_rng([seed, i, 1])
             success = False
             length = 0
             for _ in range(horizon):
-                action = np.asarray(expert.act(env, obs), dtype=np.float32)
-                next_obs, reward, terminated, truncated, info = env.step(action)
+                action = np.asarray(expert.act(env, obs), dtype=np.float32)  # keeps the expert's state current
+                if quality == "noisy":
+                    action = np.clip(action + noise_rng.normal(0.0, noise_std, action.shape), -1, 1).astype(np.float32)
+                elif quality == "random":
+                    action = noise_rng.uniform(-1.0, 1.0, action.shape).astype(np.float32)
+                next_obs, env_reward, terminated, truncated, info = env.step(action)
                 step_success = bool(info.get("is_success", False))
                 success = success or step_success
                 done = bool(terminated or truncated)
-                dataset.add_frame(_frame(obs, action, float(reward), done, step_success, s_idx, cameras,
-                                         spec.description))
+                step_reward = float(step_success) if reward == "sparse" else float(env_reward)
+                dataset.add_frame(_frame(obs, action, step_reward, done, step_success, s_idx, cameras,
+                                         spec.description, q_idx))
                 obs = next_obs
                 length += 1
                 if done:
@@ -243,7 +323,7 @@ def record_dataset(
             else:
                 episode_index = None
                 dataset.clear_episode_buffer()
-            episodes.append(EpisodeRecord(i, seed + i, chosen, success, length, keep, episode_index))
+            episodes.append(EpisodeRecord(i, seed + i, chosen, success, length, keep, episode_index, quality))
             bar.set_postfix(success=f"{n_success / (i + 1):.0%}", kept=sum(e.kept for e in episodes))
         bar.close()
         n_kept = sum(e.kept for e in episodes)
@@ -256,7 +336,7 @@ def record_dataset(
         dataset.finalize()
         report = _make_report(spec.name, root, repo_id, episodes, time.perf_counter() - start,
                               total_steps / loop_seconds if loop_seconds > 0 else float("inf"),
-                              strategies, strategy)
+                              strategies, strategy, mixed_quality=qualities is not None)
         sidecar = {
             "format": "dmpo_record/1",
             "task": spec.name,
@@ -278,6 +358,11 @@ def record_dataset(
             "n_frames": report.n_frames,
             "expert_success_rate": report.success_rate,
             "expert_success_rate_per_strategy": report.success_rate_per_strategy,
+            "quality_mix": quality_mix or None,
+            "noise_std": noise_std if quality_mix else None,
+            "reward": reward,
+            "qualities": list(QUALITIES) if quality_mix else None,
+            "success_rate_per_quality": report.success_rate_per_quality,
             "episodes": [asdict(e) for e in episodes],
         }
         (tmp_root / "meta" / SIDECAR_NAME).write_text(json.dumps(sidecar, indent=2) + "\n")
@@ -315,7 +400,8 @@ def _hf_progress_bars(enable: bool) -> bool:
 
 
 def _make_report(task: str, root: Path, repo_id: str, episodes: list[EpisodeRecord], seconds: float,
-                 frames_per_second: float, strategies: tuple[str, ...], forced: str | None) -> RecordReport:
+                 frames_per_second: float, strategies: tuple[str, ...], forced: str | None,
+                 mixed_quality: bool = False) -> RecordReport:
     order = [s for s in strategies if forced is None or s == forced]
     counts = Counter(e.strategy for e in episodes)
     wins = Counter(e.strategy for e in episodes if e.success)
@@ -332,7 +418,14 @@ def _make_report(task: str, root: Path, repo_id: str, episodes: list[EpisodeReco
         seconds=seconds,
         frames_per_second=frames_per_second,
         episodes=episodes,
+        success_rate_per_quality=_rates_per_quality(episodes) if mixed_quality else None,
     )
+
+
+def _rates_per_quality(episodes: list[EpisodeRecord]) -> dict[str, float]:
+    counts = Counter(e.quality for e in episodes)
+    wins = Counter(e.quality for e in episodes if e.success)
+    return {q: wins[q] / counts[q] for q in QUALITIES if counts[q]}
 
 
 # ---------------------------------------------------------------------- CLI
@@ -346,6 +439,8 @@ class RecordConfig:
         dmpo-record --task=PickCube-v1 --root=data/pickcube --n_episodes=100
         dmpo-record --task=PickCube-v1 --root=data/pickcube_px --n_episodes=50 --obs_type=pixels_agent_pos \\
             --image_size=64 --only_success=true
+        dmpo-record --task=PickCube-v1 --root=data/pickcube_mixed --n_episodes=200 \\
+            --quality_mix=expert=0.4,noisy=0.4,random=0.2 --reward=sparse
         dmpo-record --list_tasks=true
 
     then ``lerobot-train --policy.type=dmpo --dataset.repo_id=local/pickcube --dataset.root=data/pickcube ...``
@@ -365,6 +460,9 @@ class RecordConfig:
     max_episode_steps: int | None = None  # episode time limit (default: the task's)
     progress: bool = True  # progress bar
     list_tasks: bool = False  # list the known tasks and exit
+    quality_mix: str = ""  # mixed-quality data for offline RL, e.g. expert=0.5,noisy=0.3,random=0.2
+    noise_std: float = 0.3  # action noise std of the 'noisy' episodes
+    reward: str = "env"  # next.reward: 'env' (the env's reward) or 'sparse' (1.0 on success, else 0.0)
 
     def __post_init__(self) -> None:
         if self.obs_type not in OBS_TYPES:
@@ -372,6 +470,10 @@ class RecordConfig:
         for name in ("n_episodes", "image_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
+        if self.reward not in REWARDS:
+            raise ValueError(f"--reward={self.reward!r} is unknown; choose one of {list(REWARDS)}")
+        if self.quality_mix:
+            parse_quality_mix(self.quality_mix, self.n_episodes)
 
 
 # the argparse spellings of earlier versions, still accepted
@@ -416,7 +518,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg.task, cfg.root, cfg.n_episodes, seed=cfg.seed, obs_type=cfg.obs_type,
             image_size=cfg.image_size, only_success=cfg.only_success, repo_id=cfg.repo_id,
             use_videos=cfg.use_videos, strategy=cfg.strategy, max_episode_steps=cfg.max_episode_steps,
-            progress=cfg.progress,
+            progress=cfg.progress, quality_mix=cfg.quality_mix or None, noise_std=cfg.noise_std, reward=cfg.reward,
         )
     except (ValueError, FileExistsError) as e:
         print(f"dmpo-record: error: {e}", file=sys.stderr)
