@@ -19,7 +19,7 @@ from .generative.chain import Chain, make_chain
 from .generative.diffusion import ddpm_loss
 from .generative.dispersive import FeatureCapture, dispersive_loss
 from .generative.flow import flow_matching_loss
-from .generative.meanflow import meanflow_loss
+from .generative.meanflow import meanflow_loss, sample_times
 from .nn.encoders import ObservationEncoder
 from .nn.velocity import ExplorationStd, ResidualMLPVelocity, select_blocks
 
@@ -126,6 +126,7 @@ class DMPOModel(nn.Module):
                 u = self.u(z, t, r, cond)
             return u, list(feats)
 
+        draws = self._data_parallel_draws(actions)
         if cfg.generator in ("flow_matching", "diffusion"):
             feats: list[Tensor] = []
 
@@ -134,13 +135,13 @@ class DMPOModel(nn.Module):
                 feats.extend(f)
                 return u
             if cfg.generator == "diffusion":
-                gen_loss = ddpm_loss(u_once, actions, cfg.diffusion_schedule())
+                gen_loss = ddpm_loss(u_once, actions, cfg.diffusion_schedule(), **draws)
                 info = {"ddpm_loss": gen_loss.detach().mean()}
             else:
-                gen_loss = flow_matching_loss(u_once, actions, self.loss_cfg)
+                gen_loss = flow_matching_loss(u_once, actions, self.loss_cfg, **draws)
                 info = {"fm_loss": gen_loss.detach().mean()}
         else:
-            out = meanflow_loss(u_fn, actions, self.loss_cfg, has_aux=True)
+            out = meanflow_loss(u_fn, actions, self.loss_cfg, has_aux=True, **draws)
             gen_loss, feats = out.loss, out.aux
             info = {"meanflow_loss": gen_loss.detach().mean(), "meanflow_mse": out.mse, "fm_loss": out.fm_mse}
 
@@ -156,7 +157,35 @@ class DMPOModel(nn.Module):
             ]).mean()
         info["dispersive_loss"] = disp.detach()
         # The dispersive term is a batch statistic; spreading it over samples keeps mean(loss) exact.
+        # Under data parallelism it is a statistic of this rank's batch (like BatchNorm without SyncBN):
+        # the ranks' terms are averaged by DDP, which is not the term of the global batch.
         return gen_loss + cfg.dispersive_weight * disp, info
+
+    def _data_parallel_draws(self, actions: Tensor) -> dict[str, Tensor]:
+        """The noise and times of this rank's samples under data parallelism; ``{}`` in one process.
+
+        ``lerobot-train`` seeds every rank alike, so ranks that drew their own noise and times would all
+        draw the same ones: rank r's i-th sample would share rank 0's i-th noise and ``(t, r)``, and the
+        W ranks would carry the noise diversity of one local batch instead of W. Every rank instead
+        draws them for the global batch of ``W * B`` samples (in the order the loss functions draw them)
+        and keeps rows ``[rank * B, (rank + 1) * B)``: the ranks' RNGs stay in lock-step, and with equal
+        local batches in rank order (accelerate's sharding: rank r gets the r-th ``B`` samples of each
+        global batch) the draws are exactly those of one process training on the global batch.
+        """
+        dist = torch.distributed
+        if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+            return {}
+        cfg, b = self.config, actions.shape[0]
+        n, rows = dist.get_world_size() * b, slice(dist.get_rank() * b, (dist.get_rank() + 1) * b)
+        kw = {"device": actions.device, "dtype": actions.dtype}
+        noise = torch.randn((n, *actions.shape[1:]), **kw)[rows]
+        if cfg.generator == "diffusion":
+            steps = torch.randint(0, cfg.diffusion_train_steps, (n,), device=actions.device)[rows]
+            return {"noise": noise, "timesteps": steps}
+        t, r = sample_times(n, self.loss_cfg, **kw)
+        if cfg.generator == "flow_matching":
+            return {"noise": noise, "t": t[rows]}
+        return {"noise": noise, "t": t[rows], "r": r[rows]}
 
 
 class DMPOPolicy(PreTrainedPolicy):
