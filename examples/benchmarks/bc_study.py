@@ -42,6 +42,8 @@ VARIANTS: dict[str, list[str]] = {
     "n_obs_steps_2": ["--policy.n_obs_steps=2", "--policy.horizon=9"],
     "obs2_mix_0.25": ["--policy.n_obs_steps=2", "--policy.horizon=9", "--policy.uniform_time_fraction=0.25"],
     "obs2_mix_0.5": ["--policy.n_obs_steps=2", "--policy.horizon=9", "--policy.uniform_time_fraction=0.5"],
+    "obs2_act8": ["--policy.n_obs_steps=2", "--policy.horizon=9", "--policy.n_action_steps=8"],
+    "obs3": ["--policy.n_obs_steps=3", "--policy.horizon=10"],
     "lr_1e-3": ["--policy.optimizer_lr=1e-3"],
     "wide_512x4": ["--policy.hidden_dim=512", "--policy.num_blocks=4"],
     "finite_difference": ["--policy.target_method=finite_difference"],
