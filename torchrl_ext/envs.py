@@ -417,10 +417,9 @@ def make_gaussian_envs(
     steps (env seeds from ``seed + 2,000,000``; they count in the budget), one action per env step.
 
     ``obs_norm=(loc, scale)`` reuses known statistics (a resumed run). Returns ``(env, eval_env, info)``
-    with ``info = {"obs_key", "loc", "scale", "probe_steps"}``.
+    with ``info = {"obs_key", "loc", "scale", "probe_steps", "make_env"}``; ``info["make_env"](n, parallel)``
+    builds more such envs and is picklable (for collector worker processes).
     """
-    from torchrl.envs import Compose, InitTracker, ObservationNorm, RewardSum, StepCounter, TransformedEnv
-
     obs_key = "observation.state"
     env_fn = task_env_factory(task, max_episode_steps=max_episode_steps, device=device)
     probe_steps = 0
@@ -433,14 +432,20 @@ def make_gaussian_envs(
         obs_norm = (obs.mean(0), obs.std(0).clamp_min(1e-2))
         probe_steps = int(obs.shape[0])
     loc, scale = obs_norm
-
-    def make(n: int, par: bool) -> TransformedEnv:
-        return TransformedEnv(make_base_env(env_fn, n, parallel=par), Compose(
-            ObservationNorm(loc=loc.clone(), scale=scale.clone(), in_keys=[obs_key], standard_normal=True),
-            StepCounter(), RewardSum(), InitTracker()))
-
-    info = {"obs_key": obs_key, "loc": loc, "scale": scale, "probe_steps": probe_steps}
+    # picklable (module-level function + partial): collector worker processes build their envs with it
+    make = functools.partial(_gaussian_env, env_fn, obs_key, loc.clone(), scale.clone())
+    info = {"obs_key": obs_key, "loc": loc, "scale": scale, "probe_steps": probe_steps, "make_env": make}
     return make(num_envs, parallel), make(1, False), info
+
+
+def _gaussian_env(env_fn, obs_key: str, loc: torch.Tensor, scale: torch.Tensor, num_envs: int,
+                  parallel: bool = False) -> TransformedEnv:
+    """``make_gaussian_envs``' env: ``num_envs`` copies of ``env_fn()`` with fixed observation statistics."""
+    from torchrl.envs import ObservationNorm
+
+    return TransformedEnv(make_base_env(env_fn, num_envs, parallel=parallel), Compose(
+        ObservationNorm(loc=loc.clone(), scale=scale.clone(), in_keys=[obs_key], standard_normal=True),
+        StepCounter(), RewardSum(), InitTracker()))
 
 
 def executed_env_steps(data: TensorDictBase) -> int:

@@ -21,6 +21,40 @@ Time is counted in *env steps*; one policy decision (a "macro step", what the co
 executes ``n_action_steps`` env steps, and GAE discounts macro steps with
 ``gamma ** n_action_steps`` (rewards of a chunk are summed).
 
+``--collector`` chooses TorchRL's collector:
+
+* ``single`` (default): one :class:`~torchrl.collectors.Collector` in this process over ``--num_envs``
+  envs (``SerialEnv``, or ``ParallelEnv`` with ``--parallel=true``); the policy is the trained actor itself.
+* ``multi_sync``: a :class:`~torchrl.collectors.MultiSyncCollector` with ``--collector_workers`` worker
+  processes; ``--num_envs`` is the *total*, split evenly (each worker steps ``num_envs / collector_workers``
+  envs of its own, so throughput comparisons keep the same envs). Every batch holds exactly the same number
+  of decisions as with ``single`` (``frames_per_batch / collector_workers`` from each worker, concatenated to
+  ``[num_envs, T]``), all collected with the weights of the last update.
+* ``multi_async``: a :class:`~torchrl.collectors.MultiAsyncCollector`: each batch is one worker's
+  ``frames_per_batch`` decisions (``[num_envs / collector_workers, T]``, i.e. ``collector_workers`` times longer
+  rollouts than ``multi_sync``), and the workers keep collecting while this process trains. A batch can
+  therefore have been collected by weights older than the last update, part of it even by the version before
+  and part by the one after a push (``policy_lag`` in the metrics: updates pushed since the oldest
+  weights in the batch). PPO stays correct with such data: its ratio ``pi_theta / pi_old`` uses the
+  log-probabilities stored at collection time, i.e. of the policy that actually acted, so it is an
+  importance weight with respect to the behaviour policy; the clipping then keeps the update close to that
+  behaviour policy rather than to the current one, and a stale batch starts with ``approx_kl > 0`` (target-KL
+  early stopping may cut it short). The budget counts the env steps of the batches trained on; TorchRL's
+  workers may run and drop a rollout that found the output queue full (``torchrl/collectors/_runner.py``),
+  and those steps are not counted.
+
+Worker processes are started with ``--collector_start_method`` (``spawn``, TorchRL's default and the only
+choice with CUDA: every worker imports torch / TorchRL / LeRobot anew, tens of seconds on a loaded machine;
+``fork``: a second, Linux and CPU only). Each worker rebuilds the actor from the checkpoint
+(:class:`ActorSpec`) and its envs with picklable factories (module-level functions + ``functools.partial``)
+and receives the weights through an explicit ``SharedMemWeightSyncScheme(atomic=True)``: the weights are
+copied to a shared-memory staging buffer after every PPO update (``collector.update_policy_weights_()``)
+and each worker copies them into its private parameters under the lock its collector holds around every
+policy call, so a policy call always sees one complete version (never a mix of two), and workers only
+change weights when they are pushed. (The actor itself is not pickled to the workers: LeRobot's
+normaliser keeps numpy views of its stats tensors, and moving those tensors to shared memory, as
+TorchRL's spawn does for a policy it sends, leaves the views dangling in this process.)
+
 Outputs under ``--output_dir``::
 
     checkpoints/<iteration>/pretrained_model/   LeRobot checkpoint (config.json, model.safetensors,
@@ -33,25 +67,37 @@ Outputs under ``--output_dir``::
 
 ``--resume=true --output_dir=DIR`` continues from ``DIR/checkpoints/last`` with the run's saved
 options (``finetune_config.json``); options given on the command line override them (e.g. a larger
-``--total_env_steps``).
+``--total_env_steps``). With ``single`` and ``multi_sync`` a resumed run repeats the uninterrupted one:
+after every checkpoint the envs are reseeded with ``seed + iteration`` and reset (``multi_sync``: the
+collector's own ``set_seed``, which also seeds each worker's torch / numpy RNGs, the exploration noise), exactly
+as a resumed run starts. ``multi_async`` cannot repeat it (which worker's batch comes next, and with which
+weights, depends on timing), and its envs are only seeded at the start of a session: ``MultiAsyncCollector``'s
+reset while workers are collecting discards or keeps in-flight batches depending on timing (and raises when
+a batch waits in its output queue).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import json
 import os
 import sys
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
-__all__ = ["ALGOS", "FinetuneConfig", "main", "run"]
+__all__ = ["ALGOS", "COLLECTORS", "ActorSpec", "FinetuneConfig", "main", "make_multi_collector", "run",
+           "worker_factories"]
 
 ALGOS = ("dmpo", "dppo", "fpo", "gaussian")
+COLLECTORS = ("single", "multi_sync", "multi_async")
+START_METHODS = ("spawn", "fork", "forkserver")
 
 
 @dataclass
@@ -68,8 +114,11 @@ class FinetuneConfig:
     torch_threads: int = 1
 
     # environments
-    num_envs: int = 16
-    parallel: bool = False  # ParallelEnv (processes) instead of SerialEnv
+    num_envs: int = 16  # all envs together (with a multi collector: split evenly across the workers)
+    parallel: bool = False  # ParallelEnv (processes) instead of SerialEnv (per worker with a multi collector)
+    collector: str = "single"  # single | multi_sync | multi_async (TorchRL collector; see the module docstring)
+    collector_workers: int = 2  # worker processes of a multi collector, each with num_envs / collector_workers envs
+    collector_start_method: str = "spawn"  # spawn | fork (CPU only; starts the workers in ~1 s) | forkserver
     max_episode_steps: int | None = None  # default: the task's
     num_inference_steps: int | None = None  # sampler steps K (default: the checkpoint's)
     exploration_sigma_min: float | None = None  # dmpo: exploration std bounds (default: the checkpoint's)
@@ -121,6 +170,26 @@ class FinetuneConfig:
                 raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise ValueError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {self.gamma}, {self.gae_lambda}")
+        if self.collector not in COLLECTORS:
+            raise ValueError(f"--collector={self.collector!r} is unknown; choose one of {COLLECTORS}")
+        if self.collector_workers < 1:
+            raise ValueError(f"--collector_workers must be >= 1, got {self.collector_workers}")
+        if self.collector_start_method not in START_METHODS:
+            raise ValueError(f"--collector_start_method={self.collector_start_method!r} is unknown; choose one of "
+                             f"{START_METHODS}")
+        if self.collector_start_method == "fork" and self.collector != "single" and self.device.startswith("cuda"):
+            raise ValueError("--collector_start_method=fork cannot start collector workers of a CUDA process; "
+                             "use spawn with --device=cuda")
+        if self.collector != "single" and self.num_envs % self.collector_workers:
+            raise ValueError(
+                f"--num_envs={self.num_envs} is the total over the workers of --collector={self.collector} and "
+                f"must be a multiple of --collector_workers={self.collector_workers}"
+            )
+
+    @property
+    def envs_per_worker(self) -> int:
+        """Envs each collector process steps (``num_envs`` with the single collector)."""
+        return self.num_envs if self.collector == "single" else self.num_envs // self.collector_workers
 
 
 def plot_curve(metrics_file: Path, out_png: Path) -> None:
@@ -168,6 +237,153 @@ def _truncate_metrics(metrics_file: Path, iteration: int) -> None:
     os.replace(tmp, metrics_file)
 
 
+# ----------------------------------------------------------------------------- actors and collectors
+@dataclass(frozen=True)
+class ActorSpec:
+    """How to build the fine-tuned checkpoint actor (DMPO / DPPO / FPO) in any process: the checkpoint and
+    every option that shapes the module or its sampling. Picklable and hashable, so collector worker
+    processes rebuild the same module (same parameter tree) and then receive the live weights through the
+    weight-sync scheme; the main process builds its actor with it too."""
+
+    algo: str
+    checkpoint: str
+    device: str = "cpu"
+    num_steps: int | None = None
+    ft_steps: int | None = None
+    dppo_min_std: float = 0.1
+    fpo_num_draws: int = 8
+    exploration_sigma_min: float | None = None
+    exploration_sigma_max: float | None = None
+
+    @classmethod
+    def from_config(cls, cfg: FinetuneConfig, checkpoint: str) -> ActorSpec:
+        return cls(algo=cfg.algo, checkpoint=str(checkpoint), device=cfg.device, num_steps=cfg.num_inference_steps,
+                   ft_steps=cfg.ft_steps, dppo_min_std=cfg.dppo_min_std, fpo_num_draws=cfg.fpo_num_draws,
+                   exploration_sigma_min=cfg.exploration_sigma_min, exploration_sigma_max=cfg.exploration_sigma_max)
+
+    def build(self, *, init_from_ema: bool = True):
+        from .actors import DMPOActor, DPPOActor, FPOActor
+
+        common = {"device": self.device, "num_steps": self.num_steps, "init_from_ema": init_from_ema}
+        if self.algo == "fpo":
+            return FPOActor.from_pretrained(self.checkpoint, num_draws=self.fpo_num_draws, **common)
+        if self.algo == "dppo":
+            return DPPOActor.from_pretrained(self.checkpoint, min_std=self.dppo_min_std, ft_steps=self.ft_steps,
+                                             **common)
+        if self.algo != "dmpo":
+            raise ValueError(f"ActorSpec builds checkpoint actors (dmpo, dppo, fpo), not algo={self.algo!r}")
+        actor = DMPOActor.from_pretrained(self.checkpoint, ft_steps=self.ft_steps, **common)
+        sigma = (self.exploration_sigma_min, self.exploration_sigma_max)
+        if sigma != (None, None):
+            lo = sigma[0] if sigma[0] is not None else actor.config.exploration_sigma_min
+            hi = sigma[1] if sigma[1] is not None else actor.config.exploration_sigma_max
+            actor.set_exploration_bounds(lo, hi)  # Python floats, not weights: every process must set them
+        return actor
+
+
+@functools.lru_cache(maxsize=4)
+def _worker_actor(spec: ActorSpec):
+    """The actor of a collector worker process, built once and shared by its policy and its envs (which
+    need its processors); its weights are replaced by the sender's when the weight-sync scheme connects."""
+    return spec.build(init_from_ema=False)
+
+
+def _worker_policy(spec: ActorSpec):
+    return _worker_actor(spec)
+
+
+def _worker_env(spec: ActorSpec, task, num_envs: int, parallel: bool, max_episode_steps: int | None, device: str):
+    from .envs import make_dmpo_env
+
+    return make_dmpo_env(task, _worker_actor(spec), num_envs=num_envs, parallel=parallel,
+                         max_episode_steps=max_episode_steps, device=device)
+
+
+def worker_factories(spec: ActorSpec, task, *, num_envs: int, parallel: bool = False,
+                     max_episode_steps: int | None = None, device: str = "cpu"):
+    """Picklable zero-argument ``(create_env_fn, policy_factory)`` of a collector worker: ``num_envs`` envs
+    of ``task`` (a task name or a picklable callable, see :func:`~torchrl_ext.envs.make_dmpo_env`) and the
+    actor of ``spec``, built in the worker from the checkpoint (nothing of this process is pickled)."""
+    return (functools.partial(_worker_env, spec, task, num_envs, parallel, max_episode_steps, device),
+            functools.partial(_worker_policy, spec))
+
+
+def _gaussian_worker_policy(obs_key: str, obs_dim: int, action_spec, num_envs: int):
+    from .actors import make_gaussian_actor
+
+    spec = action_spec.expand(num_envs, *action_spec.shape) if num_envs > 1 else action_spec
+    return make_gaussian_actor(obs_key, obs_dim, spec)
+
+
+def make_multi_collector(kind: str, policy, create_env_fn, policy_factory, *, num_workers: int,
+                         frames_per_batch: int, envs_per_worker: int, device: str = "cpu", num_threads: int = 1,
+                         track_policy_version: bool = True, start_method: str | None = "spawn"):
+    """TorchRL multi-process collector for ``kind`` (``"multi_sync"`` or ``"multi_async"``).
+
+    ``policy`` is this process's actor: TorchRL only reads its weights (it is not sent to the workers);
+    each of the ``num_workers`` workers builds its own policy with ``policy_factory()`` and its envs
+    (``envs_per_worker`` of them) with ``create_env_fn()``; both must be picklable. The weights go through
+    ``SharedMemWeightSyncScheme(atomic=True)``: at start, and at every ``update_policy_weights_()``.
+
+    ``frames_per_batch`` (decisions) is the size of every yielded batch: with ``multi_sync`` the sum over the
+    workers (``frames_per_batch / num_workers`` each), with ``multi_async`` the batch of one worker. It must
+    be a multiple of ``num_workers * envs_per_worker`` (sync) or of ``envs_per_worker`` (async), so that
+    batches are exact. Batches are ``[envs, T]`` like the single collector's (sync: the workers' envs
+    concatenated). With ``track_policy_version`` every frame carries ``"policy_version"``: the number of
+    weight pushes the worker had applied when it acted.
+
+    ``start_method`` starts the workers with ``spawn`` (TorchRL's default: each worker imports torch,
+    TorchRL and LeRobot anew, tens of seconds on a loaded machine, and unpickles the factories), ``fork``
+    (Linux, CPU only: the workers start in about a second from a copy of this process) or ``forkserver``;
+    ``None`` uses the global one.
+    """
+    from torchrl.collectors import MultiAsyncCollector, MultiSyncCollector
+    from torchrl.weight_update import SharedMemWeightSyncScheme
+
+    step = num_workers * envs_per_worker if kind == "multi_sync" else envs_per_worker
+    if frames_per_batch % step:
+        raise ValueError(f"frames_per_batch={frames_per_batch} must be a multiple of {step} for {kind} "
+                         f"({num_workers} workers x {envs_per_worker} envs)")
+    common = dict(
+        policy=policy, policy_factory=policy_factory, total_frames=-1, device=device,
+        weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+        num_threads=num_threads, num_sub_threads=num_threads, track_policy_version=track_policy_version,
+    )
+    envs = [create_env_fn] * num_workers
+    with _mp_start_method(start_method):  # the workers are started in the constructor
+        if kind == "multi_sync":
+            # Stack the workers' [n, T] (or [T]) batches to [W, n, T] and merge to [W * n, T]. (cat_results=0
+            # would do it in one go but TorchRL refuses it without buffers, and the chunk action's spec is
+            # dynamic (MultiAction: [-1, A]) so the workers collect without buffers: _multi_sync.py:419.)
+            return MultiSyncCollector(envs, frames_per_batch=[frames_per_batch // num_workers] * num_workers,
+                                      cat_results="stack", postproc=_merge_worker_dims if envs_per_worker > 1 else None,
+                                      **common)
+        if kind == "multi_async":
+            return MultiAsyncCollector(envs, frames_per_batch=frames_per_batch, **common)
+    raise ValueError(f"unknown multi collector {kind!r}; choose multi_sync or multi_async")
+
+
+def _merge_worker_dims(data):
+    return data.flatten(0, 1)
+
+
+@contextlib.contextmanager
+def _mp_start_method(method: str | None):
+    """Make ``method`` the global multiprocessing start method meanwhile (TorchRL's multi collectors take
+    theirs from it, ``torchrl/_utils.py:_get_default_mp_start_method``, and have no argument for it)."""
+    import multiprocessing as mp
+
+    previous = mp.get_start_method(allow_none=True)
+    if method is None or method == previous:
+        yield
+        return
+    mp.set_start_method(method, force=True)
+    try:
+        yield
+    finally:
+        mp.set_start_method(previous, force=True)
+
+
 def _build_gaussian(cfg: FinetuneConfig, obs_norm):
     from torchrl.modules import MLP, ValueOperator
     from torchrl.objectives import ClipPPOLoss
@@ -190,6 +406,14 @@ def _build_gaussian(cfg: FinetuneConfig, obs_norm):
     gae = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
     actor_opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr, eps=1e-5)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr, eps=1e-5)
+    if cfg.collector != "single":
+        n = cfg.envs_per_worker
+        if not env.is_closed:  # the workers step their own envs (a batched env not started yet is "closed")
+            env.close()
+        env = None
+        info["worker_env_fn"] = functools.partial(info["make_env"], n, cfg.parallel)
+        info["worker_policy_fn"] = functools.partial(_gaussian_worker_policy, obs_key, obs_dim,
+                                                     eval_env.action_spec, n)
     return actor, critic, env, eval_env, loss, gae, actor_opt, critic_opt, info
 
 
@@ -198,28 +422,24 @@ def _build(cfg: FinetuneConfig, checkpoint: str | None, init_from_ema: bool, obs
         return _build_gaussian(cfg, obs_norm)
     from torchrl.objectives.value import GAE
 
-    from .actors import DMPOActor, DPPOActor, FPOActor
     from .critics import make_dmpo_critic
     from .envs import make_dmpo_env
     from .objectives import BCSchedule, DMPOLoss, DPPOLoss, FPOLoss
 
-    common = {"device": cfg.device, "num_steps": cfg.num_inference_steps, "init_from_ema": init_from_ema}
     ppo_kwargs = {"clip_epsilon": cfg.clip_epsilon, "loss_critic_type": cfg.loss_critic_type,
                   "normalize_advantage": cfg.normalize_advantage, "critic_coeff": 1.0}
-    if cfg.algo == "fpo":
-        actor = FPOActor.from_pretrained(checkpoint, num_draws=cfg.fpo_num_draws, **common)
-    elif cfg.algo == "dppo":
-        actor = DPPOActor.from_pretrained(checkpoint, min_std=cfg.dppo_min_std, ft_steps=cfg.ft_steps, **common)
-    else:
-        actor = DMPOActor.from_pretrained(checkpoint, ft_steps=cfg.ft_steps, **common)
-        sigma = (cfg.exploration_sigma_min, cfg.exploration_sigma_max)
-        if sigma != (None, None):
-            lo = sigma[0] if sigma[0] is not None else actor.config.exploration_sigma_min
-            hi = sigma[1] if sigma[1] is not None else actor.config.exploration_sigma_max
-            actor.set_exploration_bounds(lo, hi)
+    spec = ActorSpec.from_config(cfg, checkpoint)
+    actor = spec.build(init_from_ema=init_from_ema)
     critic = make_dmpo_critic(actor).to(cfg.device)
-    env = make_dmpo_env(cfg.task, actor, num_envs=cfg.num_envs, parallel=cfg.parallel,
-                        max_episode_steps=cfg.max_episode_steps, device=cfg.device)
+    extra: dict[str, Any] = {}
+    if cfg.collector == "single":
+        env = make_dmpo_env(cfg.task, actor, num_envs=cfg.num_envs, parallel=cfg.parallel,
+                            max_episode_steps=cfg.max_episode_steps, device=cfg.device)
+    else:  # the workers build their envs (and actor) from the checkpoint
+        env = None
+        extra["worker_env_fn"], extra["worker_policy_fn"] = worker_factories(
+            spec, cfg.task, num_envs=cfg.envs_per_worker, parallel=cfg.parallel,
+            max_episode_steps=cfg.max_episode_steps, device=cfg.device)
     eval_env = make_dmpo_env(cfg.task, actor, num_envs=1, max_episode_steps=cfg.max_episode_steps,
                              device=cfg.device)
     if cfg.algo == "fpo":
@@ -237,7 +457,7 @@ def _build(cfg: FinetuneConfig, checkpoint: str | None, init_from_ema: bool, obs
     critic_params = [p for p in critic.parameters() if p.requires_grad]
     actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr)
     critic_opt = torch.optim.Adam(critic_params, lr=cfg.critic_lr)
-    return actor, critic, env, eval_env, loss, gae, actor_opt, critic_opt, {}
+    return actor, critic, env, eval_env, loss, gae, actor_opt, critic_opt, extra
 
 
 def run(cfg: FinetuneConfig) -> dict[str, Any]:
@@ -295,12 +515,16 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
         (out_dir / "finetune_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
 
     n_exec = getattr(actor, "n_action_steps", 1)  # env steps per decision (1 for the Gaussian baseline)
-    frames_per_batch = max(cfg.num_envs, (cfg.env_steps_per_batch // n_exec) // cfg.num_envs * cfg.num_envs)
+    # decisions per batch: a multiple of the envs that collect one batch (all of them; one worker's for multi_async)
+    batch_envs = cfg.envs_per_worker if cfg.collector == "multi_async" else cfg.num_envs
+    frames_per_batch = max(batch_envs, (cfg.env_steps_per_batch // n_exec) // batch_envs * batch_envs)
     minibatch = min(cfg.minibatch_size, frames_per_batch)
     update_cfg = PPOUpdateConfig(num_epochs=cfg.num_epochs, minibatch_size=minibatch, target_kl=cfg.target_kl,
                                  max_grad_norm=cfg.max_grad_norm)
     remaining = cfg.total_env_steps - env_steps
-    finite_keys = [env.reward_key, env.action_key, *env.observation_spec.keys(True, True)]
+    spec_env = env if env is not None else eval_env  # same transforms and keys
+    finite_keys = [spec_env.reward_key, spec_env.action_key, *spec_env.observation_spec.keys(True, True)]
+    multi = cfg.collector != "single"
     metrics_file = out_dir / "metrics.jsonl"
     if state is not None and metrics_file.is_file():
         _truncate_metrics(metrics_file, iteration)
@@ -330,10 +554,29 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
 
     summary: dict[str, Any] = {"initial_eval": history.get("initial_eval")}
     if remaining > 0:
-        env.set_seed(cfg.seed + iteration)
         # Collect until the executed env steps reach the budget (chunks cut short by an episode's end
         # execute fewer than n_action_steps, so the number of batches is not known in advance).
-        collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=-1, device=cfg.device)
+        if multi:
+            if cfg.collector == "multi_async" and cfg.save_every:
+                warnings.warn("--collector=multi_async: a run resumed from a checkpoint does not repeat the "
+                              "uninterrupted one (batches arrive in worker-timing order, from possibly stale "
+                              "weights); use multi_sync for reproducible resumes", stacklevel=2)
+            collector = make_multi_collector(
+                cfg.collector, actor, extra["worker_env_fn"], extra["worker_policy_fn"],
+                num_workers=cfg.collector_workers, frames_per_batch=frames_per_batch,
+                envs_per_worker=cfg.envs_per_worker, device=cfg.device, num_threads=cfg.torch_threads,
+                start_method=cfg.collector_start_method)
+            try:
+                # seeds the workers' envs (consecutive seeds across workers, as SerialEnv does across envs)
+                # and their torch / numpy RNGs (exploration noise), then resets them
+                collector.set_seed(cfg.seed + iteration)
+            except BaseException:
+                collector.shutdown()
+                raise
+        else:
+            env.set_seed(cfg.seed + iteration)
+            collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=-1, device=cfg.device)
+        pushes = 0  # weight versions sent to the workers (multi collectors)
         buffer = ReplayBuffer(storage=LazyTensorStorage(frames_per_batch), sampler=SamplerWithoutReplacement(),
                               batch_size=minibatch)
         bar = tqdm(total=cfg.total_env_steps, initial=env_steps, unit="step", disable=not cfg.progress,
@@ -350,8 +593,17 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
                 with torch.no_grad():
                     gae(data)
                 row: dict[str, Any] = {"iteration": iteration, "env_steps": env_steps, **episode_stats(data)}
+                if multi and ("next", "policy_version") in data.keys(True):
+                    # the workers' tag at each env step (the root entry of a batch's first step is the tag of
+                    # the step before it, so it can predate a push made between two batches)
+                    row["policy_lag"] = pushes - int(data["next", "policy_version"].min())
                 train_actor = iteration > cfg.critic_warmup_iters
                 row.update(ppo_update(loss, data, buffer, actor_opt, critic_opt, update_cfg, train_actor=train_actor))
+                if multi:
+                    # the workers act with private copies: send them the new version (atomic: each worker
+                    # swaps it in between two policy calls; this returns once every worker has it)
+                    collector.update_policy_weights_()
+                    pushes += 1
                 if train_actor and hasattr(loss, "step_schedule"):
                     loss.step_schedule()
                 if hasattr(loss, "bc_coeff"):
@@ -374,8 +626,11 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
                     # checkpoint starts (the simulators' in-flight episodes are not in a checkpoint),
                     # so a resumed run repeats the uninterrupted one. GAE has already bootstrapped the
                     # cut episodes from V(next observation), as for a time limit.
-                    env.set_seed(cfg.seed + iteration)
-                    collector.reset()
+                    if not multi:
+                        env.set_seed(cfg.seed + iteration)
+                        collector.reset()
+                    elif cfg.collector == "multi_sync":  # the workers wait for the next batch request
+                        collector.set_seed(cfg.seed + iteration)  # also resets
                 if env_steps >= cfg.total_env_steps:
                     break
         finally:
@@ -387,7 +642,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     ckpt = save_training_checkpoint(out_dir, iteration, actor, training_state())
     plot_curve(metrics_file, out_dir / "curve.png")
     eval_env.close()
-    if not env.is_closed:
+    if env is not None and not env.is_closed:
         env.close()
     policy_dir = "policy" if cfg.algo == "gaussian" else "pretrained_model"
     summary.update({"final_eval": final_eval, "iteration": iteration, "env_steps": env_steps,
