@@ -109,3 +109,31 @@ def test_gpu_backend_many_envs_in_one_process():
     assert ro["next", "done"].squeeze(-1)[:, 4].all()  # 10 env steps = 5 chunks for every sub-env
     assert torch.isfinite(ro["next", "reward"]).all()
     env.close()
+
+
+def test_finetune_sim_backend_options_are_validated():
+    from torchrl_ext.finetune import FinetuneConfig, _gpu_sim_factory
+
+    with pytest.raises(ValueError, match="sim_backend"):
+        FinetuneConfig(sim_backend="gpu")
+    with pytest.raises(ValueError, match="collector=single"):
+        FinetuneConfig(sim_backend="physx_cuda", collector="multi_sync")
+    with pytest.raises(ValueError, match="gaussian"):
+        FinetuneConfig(sim_backend="physx_cuda", algo="gaussian")
+    pol, pre, post = tiny_dmpo_policy(10, 4)
+    actor = DMPOActor(pol, preprocessor=pre, postprocessor=post)
+    with pytest.raises(ValueError, match="needs a ManiSkill task"):
+        _gpu_sim_factory(FinetuneConfig(task="FetchReach-v4", sim_backend="physx_cuda"), actor)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="physx_cuda needs a CUDA GPU (none on this machine)")
+def test_dmpo_finetune_on_the_gpu_simulation(tmp_path):
+    from torchrl_ext.finetune import FinetuneConfig, run
+
+    ckpt = tmp_path / "bc" / "pretrained_model"
+    for obj in tiny_dmpo_policy(42, 4, horizon=4, n_action_steps=2):
+        obj.save_pretrained(ckpt)
+    summary = run(FinetuneConfig(checkpoint=str(ckpt), task=TASK, sim_backend="physx_cuda", device="cuda",
+                                 num_envs=32, env_steps_per_batch=1024, total_env_steps=2048, eval_episodes=2,
+                                 output_dir=str(tmp_path / "ppo"), progress=False))
+    assert summary["env_steps"] >= 2048 and summary["iteration"] >= 2

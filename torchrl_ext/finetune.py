@@ -21,6 +21,11 @@ Time is counted in *env steps*; one policy decision (a "macro step", what the co
 executes ``n_action_steps`` env steps, and GAE discounts macro steps with
 ``gamma ** n_action_steps`` (rewards of a chunk are summed).
 
+``--sim_backend=physx_cuda`` (ManiSkill tasks, a CUDA GPU, ``--collector=single``, ideally
+``--device=cuda``): all ``--num_envs`` envs run in one ManiSkill GPU simulation in this process
+(:class:`~torchrl_ext.maniskill_vec.ManiSkillVecEnv`, the same keys and transforms as the CPU envs);
+the default ``cpu`` gives every env its own simulator.
+
 ``--collector`` chooses TorchRL's collector:
 
 * ``single`` (default): one :class:`~torchrl.collectors.Collector` in this process over ``--num_envs``
@@ -97,6 +102,7 @@ __all__ = ["ALGOS", "COLLECTORS", "ActorSpec", "FinetuneConfig", "main", "make_m
 
 ALGOS = ("dmpo", "dppo", "fpo", "gaussian")
 COLLECTORS = ("single", "multi_sync", "multi_async")
+SIM_BACKENDS = ("cpu", "physx_cuda")
 START_METHODS = ("spawn", "fork", "forkserver")
 
 
@@ -118,6 +124,7 @@ class FinetuneConfig:
     parallel: bool = False  # ParallelEnv (processes) instead of SerialEnv (per worker with a multi collector)
     collector: str = "single"  # single | multi_sync | multi_async (TorchRL collector; see the module docstring)
     collector_workers: int = 2  # worker processes of a multi collector, each with num_envs / collector_workers envs
+    sim_backend: str = "cpu"  # cpu (one simulator per env) | physx_cuda (ManiSkill tasks: all num_envs in one GPU simulation)
     collector_start_method: str = "spawn"  # spawn | fork (CPU only; starts the workers in ~1 s) | forkserver
     max_episode_steps: int | None = None  # default: the task's
     num_inference_steps: int | None = None  # sampler steps K (default: the checkpoint's)
@@ -170,6 +177,14 @@ class FinetuneConfig:
                 raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise ValueError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {self.gamma}, {self.gae_lambda}")
+        if self.sim_backend not in SIM_BACKENDS:
+            raise ValueError(f"--sim_backend={self.sim_backend!r} is unknown; choose one of {SIM_BACKENDS}")
+        if self.sim_backend == "physx_cuda" and self.collector != "single":
+            raise ValueError("--sim_backend=physx_cuda simulates all --num_envs in this process on the GPU; use it "
+                             f"with --collector=single (got --collector={self.collector})")
+        if self.sim_backend == "physx_cuda" and self.algo == "gaussian":
+            raise ValueError("--sim_backend=physx_cuda is for the checkpoint algorithms (dmpo, dppo, fpo), "
+                             "not --algo=gaussian")
         if self.collector not in COLLECTORS:
             raise ValueError(f"--collector={self.collector!r} is unknown; choose one of {COLLECTORS}")
         if self.collector_workers < 1:
@@ -417,6 +432,22 @@ def _build_gaussian(cfg: FinetuneConfig, obs_norm):
     return actor, critic, env, eval_env, loss, gae, actor_opt, critic_opt, info
 
 
+def _gpu_sim_factory(cfg: FinetuneConfig, actor):
+    """``--sim_backend=physx_cuda``: a factory of :class:`~torchrl_ext.maniskill_vec.ManiSkillVecEnv` with
+    ``cfg.num_envs`` sub-envs of the ManiSkill task (pixels when the policy has image inputs)."""
+    from lerobot_dmpo.envs.tasks import get_task
+
+    from .maniskill_vec import ManiSkillVecEnv
+
+    if get_task(cfg.task).suite != "maniskill":
+        raise ValueError(f"--sim_backend=physx_cuda needs a ManiSkill task; {cfg.task} is simulated on CPU only")
+    images = actor.config.image_features
+    size = next(iter(images.values())).shape[-1] if images else 64
+    return functools.partial(ManiSkillVecEnv, cfg.task, cfg.num_envs, sim_backend="physx_cuda",
+                             obs_type="pixels_agent_pos" if images else "state", image_size=int(size),
+                             max_episode_steps=cfg.max_episode_steps, device=cfg.device)
+
+
 def _build(cfg: FinetuneConfig, checkpoint: str | None, init_from_ema: bool, obs_norm=None):
     if cfg.algo == "gaussian":
         return _build_gaussian(cfg, obs_norm)
@@ -432,7 +463,9 @@ def _build(cfg: FinetuneConfig, checkpoint: str | None, init_from_ema: bool, obs
     actor = spec.build(init_from_ema=init_from_ema)
     critic = make_dmpo_critic(actor).to(cfg.device)
     extra: dict[str, Any] = {}
-    if cfg.collector == "single":
+    if cfg.sim_backend == "physx_cuda":  # one ManiSkill GPU simulation of all the envs, batched in this process
+        env = make_dmpo_env(_gpu_sim_factory(cfg, actor), actor, device=cfg.device)
+    elif cfg.collector == "single":
         env = make_dmpo_env(cfg.task, actor, num_envs=cfg.num_envs, parallel=cfg.parallel,
                             max_episode_steps=cfg.max_episode_steps, device=cfg.device)
     else:  # the workers build their envs (and actor) from the checkpoint
