@@ -150,19 +150,10 @@ class ManiSkillVecEnv(EnvBase):
             return torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         return torch.as_tensor(s).to(self.device, torch.bool).reshape(self.num_envs)
 
-    def _fresh_cpu_obs(self) -> tuple[Any, dict]:
-        # As ManiSkillEnv.reset: the CPU scene keeps the last episode's contacts until the next physics
-        # step, so contact-based flags would read stale values; evaluate the reset state without them.
-        scene = self._ms.scene
-        scene.get_pairwise_contact_impulses = lambda *_: torch.zeros((1, 3))
-        try:
-            info = self._ms.get_info()
-            return self._ms.get_obs(info), info
-        finally:
-            del scene.get_pairwise_contact_impulses
-
     # ------------------------------------------------------------------ EnvBase API
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        from lerobot_dmpo.envs import maniskill as ms_tasks
+
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(self.num_envs).to(self.device, torch.bool)
@@ -180,7 +171,7 @@ class ManiSkillVecEnv(EnvBase):
                 idx = mask.nonzero().flatten().to(self._sim_device)
                 obs, info = self._ms.reset(options={"env_idx": idx})
         if self.sim_backend == "physx_cpu" and bool(mask.any()):
-            obs, fresh = self._fresh_cpu_obs()
+            obs, fresh = ms_tasks.reset_state_without_contacts(self._ms)  # as the single-env wrapper
             info = {**info, **fresh}
         self._elapsed[mask] = 0
         false = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)

@@ -84,6 +84,23 @@ def _np(x: Any) -> np.ndarray:
     return x[0] if x.ndim >= 1 and x.shape[0] == 1 else x
 
 
+def reset_state_without_contacts(ms_env) -> tuple[Any, dict]:
+    """``(obs, info)`` of a just-reset CPU ManiSkill env, evaluated without contacts.
+
+    The CPU scene keeps the previous episode's contacts until the next physics step, so contact-based
+    flags (PickCube's ``is_grasped`` in ``agent_pos``) would read "grasped" in the first observation
+    after a successful episode; the reset state is re-evaluated with the contact query returning zeros."""
+    import torch
+
+    scene = ms_env.scene
+    scene.get_pairwise_contact_impulses = lambda *_: torch.zeros((1, 3))
+    try:
+        info = ms_env.get_info()
+        return ms_env.get_obs(info), info
+    finally:
+        del scene.get_pairwise_contact_impulses
+
+
 class ManiSkillEnv(gym.Env):
     """One ManiSkill3 env (``num_envs=1``, CPU physics) as a plain LeRobot-style ``gymnasium.Env``.
 
@@ -204,16 +221,7 @@ class ManiSkillEnv(gym.Env):
         # ManiSkill calls torch.manual_seed inside reset; keep the caller's torch RNG untouched.
         with torch.random.fork_rng(devices=[]):
             _, info = self._ms.reset(seed=seed, options=options)
-        # The CPU scene keeps the previous episode's contacts until the next physics step, so
-        # contact-based flags (PickCube's ``is_grasped`` in ``agent_pos``) would read "grasped" in the
-        # first observation after a successful episode. Re-evaluate the reset state without them.
-        scene = self._ms.scene
-        scene.get_pairwise_contact_impulses = lambda *_: torch.zeros((1, 3))
-        try:
-            fresh = self._ms.get_info()
-            obs = self._ms.get_obs(fresh)
-        finally:
-            del scene.get_pairwise_contact_impulses
+        obs, fresh = reset_state_without_contacts(self._ms)
         info = {**info, **fresh}
         self._elapsed = 0
         return self._convert_obs(obs), self._convert_info(info)
