@@ -12,7 +12,7 @@ export WANDB_MODE ?= disabled
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-finetune bench-one-step bench-bc bench-compare bench-faults bench-long clean
+.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-finetune bench-one-step bench-bc bench-compare bench-faults bench-long bench-scale clean
 
 install: $(STAMP)
 
@@ -61,6 +61,10 @@ bench-faults: $(STAMP)
 ## 10,000 BC steps and 200 PPO iterations at the defaults: no NaN/inf, gradient norms, BC learning curve (about an hour).
 bench-long: $(STAMP)
 	$(VENV)/bin/python examples/benchmarks/long_run.py --out outputs/benchmarks/long_run
+
+## BC samples/s with 1 and 2 torchrun processes, PPO env steps/s with 1 and 2 collector workers (minutes).
+bench-scale: $(STAMP)
+	$(VENV)/bin/python examples/benchmarks/scale.py --out outputs/benchmarks/scale
 
 ## DMPO beside flow matching, diffusion (DDIM/DDPM), D2PPO, DPPO, FPO and Gaussian PPO (hours on this CPU).
 COMPARE_ARGS ?= --ft-seeds 0,1
