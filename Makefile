@@ -31,7 +31,7 @@ lint: $(STAMP)
 
 ## The test command: unit + integration tests (real lerobot-train / lerobot-eval / simulators), no slow ones.
 test: $(STAMP) lint
-	$(VENV)/bin/python -m pytest -m "not slow" -q -p no:cacheprovider -n 2 --dist loadfile --no-loadscope-reorder tests
+	$(VENV)/bin/python -m pytest -m "not slow" -q -p no:cacheprovider -n 2 --dist loadfile --no-loadscope-reorder --durations=25 tests
 
 test-all: $(STAMP)
 	$(VENV)/bin/python -m pytest -q -p no:cacheprovider -n 2 --dist loadfile --no-loadscope-reorder tests
