@@ -17,7 +17,7 @@ from pathlib import Path
 from .envs.tasks import held_out_seed  # noqa: F401  (re-exported for the demo and the benchmarks)
 
 _TRAIN_LINE = re.compile(r"\bstep:(\d+[KMB]?)\s.*?\bloss:([0-9.eE+-]+)")
-_METRIC = re.compile(r"\b([a-z_]+):([0-9.eE+-]+)")
+_METRIC = re.compile(r"(?<![a-z_/])([a-z_/]+):([0-9.eE+-]+)")
 
 
 def _parse_count(s: str) -> int:
