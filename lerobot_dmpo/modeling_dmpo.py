@@ -15,6 +15,7 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 
 from .configuration_dmpo import DMPOConfig
+from .data_parallel import global_batch_rows
 from .generative.chain import Chain, make_chain
 from .generative.diffusion import ddpm_loss
 from .generative.dispersive import FeatureCapture, dispersive_loss
@@ -164,19 +165,15 @@ class DMPOModel(nn.Module):
     def _data_parallel_draws(self, actions: Tensor) -> dict[str, Tensor]:
         """The noise and times of this rank's samples under data parallelism; ``{}`` in one process.
 
-        ``lerobot-train`` seeds every rank alike, so ranks that drew their own noise and times would all
-        draw the same ones: rank r's i-th sample would share rank 0's i-th noise and ``(t, r)``, and the
-        W ranks would carry the noise diversity of one local batch instead of W. Every rank instead
-        draws them for the global batch of ``W * B`` samples (in the order the loss functions draw them)
-        and keeps rows ``[rank * B, (rank + 1) * B)``: the ranks' RNGs stay in lock-step, and with equal
-        local batches in rank order (accelerate's sharding: rank r gets the r-th ``B`` samples of each
-        global batch) the draws are exactly those of one process training on the global batch.
+        Drawn for the global batch in the order the loss functions draw them, this rank's rows kept
+        (:mod:`lerobot_dmpo.data_parallel`: otherwise every rank, seeded alike, would draw the same noise
+        and ``(t, r)`` for its i-th sample).
         """
-        dist = torch.distributed
-        if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
-            return {}
         cfg, b = self.config, actions.shape[0]
-        n, rows = dist.get_world_size() * b, slice(dist.get_rank() * b, (dist.get_rank() + 1) * b)
+        split = global_batch_rows(b)
+        if split is None:
+            return {}
+        n, rows = split
         kw = {"device": actions.device, "dtype": actions.dtype}
         noise = torch.randn((n, *actions.shape[1:]), **kw)[rows]
         if cfg.generator == "diffusion":

@@ -249,3 +249,25 @@ def test_each_rank_draws_its_rows_of_the_global_batch_draws(generator, monkeypat
         assert torch.equal(draws["noise"], noise[rows])
         for k, v in times.items():
             assert torch.equal(draws[k], v[rows]), k
+
+
+def test_random_shift_offsets_are_the_ranks_rows_of_the_global_batch(monkeypatch):
+    """Image augmentation under data parallelism: rank r's crops are rows ``[r n, (r + 1) n)`` of the
+    crops one process makes of the whole global batch (not a repeat of rank 0's offsets)."""
+    import torch.distributed as dist
+
+    from lerobot_dmpo.nn.encoders import random_shift
+
+    world, n, pad = 3, 4, 4
+    images = torch.rand(world * n, 3, 12, 12, generator=torch.Generator().manual_seed(1))
+    torch.manual_seed(7)
+    one_process = random_shift(images, pad)
+    monkeypatch.setattr(dist, "is_initialized", lambda: True)
+    monkeypatch.setattr(dist, "get_world_size", lambda group=None: world)
+    per_rank = []
+    for rank in range(world):
+        monkeypatch.setattr(dist, "get_rank", lambda group=None, rank=rank: rank)
+        torch.manual_seed(7)  # every rank seeded alike, as lerobot-train does
+        per_rank.append(random_shift(images[rank * n:(rank + 1) * n], pad))
+    assert torch.equal(torch.cat(per_rank), one_process)
+    assert not torch.equal(per_rank[0], random_shift(images[:n], 0))  # it did shift

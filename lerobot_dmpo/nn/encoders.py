@@ -6,6 +6,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
+from ..data_parallel import global_batch_rows
+
 
 class StateEncoder(nn.Module):
     """MLP over a flattened observation history ``(B, n_obs_steps, D) -> (B, out_dim)``."""
@@ -25,13 +27,16 @@ class StateEncoder(nn.Module):
 
 def random_shift(images: Tensor, pad: int, generator: torch.Generator | None = None) -> Tensor:
     """DrQ-style augmentation: replicate-pad by ``pad`` pixels and crop back at a random offset
-    (one offset per image). ``images``: ``(N, C, H, W)``."""
+    (one offset per image). ``images``: ``(N, C, H, W)``. Under data parallelism the offsets are this
+    rank's rows of the global batch's (:mod:`lerobot_dmpo.data_parallel`), not a repeat of rank 0's."""
     if pad == 0:
         return images
     n, _, h, w = images.shape
     padded = F.pad(images, (pad, pad, pad, pad), mode="replicate")
-    dx = torch.randint(0, 2 * pad + 1, (n,), device=images.device, generator=generator)
-    dy = torch.randint(0, 2 * pad + 1, (n,), device=images.device, generator=generator)
+    split = global_batch_rows(n)
+    total, rows = split if split is not None else (n, slice(0, n))
+    dx = torch.randint(0, 2 * pad + 1, (total,), device=images.device, generator=generator)[rows]
+    dy = torch.randint(0, 2 * pad + 1, (total,), device=images.device, generator=generator)[rows]
     rows = (torch.arange(h, device=images.device)[None, :] + dy[:, None])[:, :, None]  # (N, H, 1)
     cols = (torch.arange(w, device=images.device)[None, :] + dx[:, None])[:, None, :]  # (N, 1, W)
     batch = torch.arange(n, device=images.device)[:, None, None]  # (N, 1, 1)
