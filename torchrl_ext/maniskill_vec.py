@@ -33,6 +33,9 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from lerobot_dmpo.envs import maniskill as ms_tasks
+from lerobot_dmpo.envs.tasks import OBS_TYPES
+
 from .envs import ELAPSED_KEY, SUCCESS_KEY
 
 __all__ = ["SIM_BACKENDS", "ManiSkillVecEnv"]
@@ -65,9 +68,6 @@ class ManiSkillVecEnv(EnvBase):
         device: str | torch.device | None = None,
     ):
         import gymnasium as gym
-
-        from lerobot_dmpo.envs import maniskill as ms_tasks
-        from lerobot_dmpo.envs.tasks import OBS_TYPES
 
         if task not in ms_tasks._TASKS:
             raise ValueError(f"unknown ManiSkill task {task!r}; known: {', '.join(sorted(ms_tasks._TASKS))}")
@@ -152,8 +152,6 @@ class ManiSkillVecEnv(EnvBase):
 
     # ------------------------------------------------------------------ EnvBase API
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        from lerobot_dmpo.envs import maniskill as ms_tasks
-
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(self.num_envs).to(self.device, torch.bool)
