@@ -77,6 +77,11 @@ class DMPOConfig(PreTrainedConfig):
             ``min(ema_decay, (1 + n) / (ema_warmup + n))``.
         exploration_sigma_min / exploration_sigma_max: bounds of the learned exploration std used by
             PPO fine-tuning (normalised action units); unused in behaviour cloning.
+        num_critics / critic_hidden_dims: the state-action critics ``Q(s, a)`` the checkpoint holds
+            (0: none; MeanFlow Q-learning, ``dmpo-qlearn``, writes them; state observations only).
+        num_action_candidates: value-guided best-of-K when acting: draw K one-step chunks and
+            execute the one the critics value most (mean over the ensemble); 1 = the plain policy
+            sample. K > 1 needs ``num_critics >= 1``.
         optimizer_* / scheduler_*: presets used by ``lerobot-train``.
     """
 
@@ -147,6 +152,11 @@ class DMPOConfig(PreTrainedConfig):
     exploration_sigma_min: float = 0.1  # [0.01, 0.2] did not move FetchPickAndPlace in our PPO probes
     exploration_sigma_max: float = 0.5
 
+    # Q-learning critics (written by dmpo-qlearn) and best-of-K acting
+    num_critics: int = 0
+    critic_hidden_dims: list[int] = field(default_factory=lambda: [256, 256])
+    num_action_candidates: int = 1
+
     # Training presets
     optimizer_lr: float = 3e-4
     optimizer_betas: tuple[float, float] = (0.9, 0.999)
@@ -195,6 +205,19 @@ class DMPOConfig(PreTrainedConfig):
             raise ValueError(
                 "`exploration_sigma_min` and `exploration_sigma_max` must satisfy 0 < min < max, got "
                 f"{self.exploration_sigma_min}, {self.exploration_sigma_max}"
+            )
+        if not isinstance(self.num_critics, int) or self.num_critics < 0:
+            raise ValueError(f"`num_critics` must be an integer >= 0, got {self.num_critics!r}")
+        if not self.critic_hidden_dims or any(not isinstance(h, int) or h < 1 for h in self.critic_hidden_dims):
+            raise ValueError(f"`critic_hidden_dims` must be a non-empty list of positive integers, got "
+                             f"{self.critic_hidden_dims!r}")
+        if not isinstance(self.num_action_candidates, int) or self.num_action_candidates < 1:
+            raise ValueError(f"`num_action_candidates` must be a positive integer, got {self.num_action_candidates!r}")
+        if self.num_action_candidates > 1 and self.num_critics == 0:
+            raise ValueError(
+                f"`num_action_candidates`={self.num_action_candidates} (best-of-K) needs critics to rank the "
+                "candidates, but `num_critics`=0: use a checkpoint written by dmpo-qlearn or set "
+                "num_action_candidates=1"
             )
         if self.drop_n_last_frames is None:
             self.drop_n_last_frames = self.horizon - self.n_action_steps - self.n_obs_steps + 1
@@ -247,6 +270,11 @@ class DMPOConfig(PreTrainedConfig):
             raise ValueError(
                 "dmpo needs at least one input among `observation.state`, `observation.environment_state` "
                 f"and `observation.images.*`; got input_features={list((self.input_features or {}).keys())}"
+            )
+        if self.num_critics and self.image_features:
+            raise ValueError(
+                f"`num_critics`={self.num_critics}: the Q-learning critics take state observations only, but the "
+                f"policy sees images {list(self.image_features)}; set num_critics=0"
             )
         for key, ft in self.image_features.items():
             if len(ft.shape) != 3:

@@ -21,6 +21,7 @@ from .generative.diffusion import ddpm_loss
 from .generative.dispersive import FeatureCapture, dispersive_loss
 from .generative.flow import flow_matching_loss
 from .generative.meanflow import meanflow_loss, sample_times
+from .nn.critic import CriticEnsemble
 from .nn.encoders import ObservationEncoder
 from .nn.velocity import ExplorationStd, ResidualMLPVelocity, select_blocks
 
@@ -44,6 +45,7 @@ class DMPOModel(nn.Module):
                 state_dims[key] = ft.shape[0]
         image_shapes = {k: tuple(ft.shape) for k, ft in config.image_features.items()}
         self.input_keys = [*state_dims, *image_shapes]
+        self.state_dims = state_dims
         self.action_dim = config.action_feature.shape[0]
         self.encoder = ObservationEncoder(
             state_dims=state_dims,
@@ -206,6 +208,9 @@ class DMPOPolicy(PreTrainedPolicy):
             # changes how the policy acts (deepcopy would have given the EMA copy its own).
             self.ema_model.config = config
         self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
+        self.critic: CriticEnsemble | None = None
+        if config.num_critics:
+            self.attach_critics(config.num_critics, config.critic_hidden_dims)
         self.frozen_model: DMPOModel | None = None
         if config.frozen_chain_steps:
             self.frozen_model = self._frozen_copy()
@@ -253,6 +258,47 @@ class DMPOPolicy(PreTrainedPolicy):
             self.frozen_model = self._frozen_copy()
         self.config.frozen_chain_steps = int(steps)
         return self.frozen_model
+
+    @property
+    def critic_in_dim(self) -> int:
+        """Input features of a critic: every state input's ``n_obs_steps`` frames + the executed rows."""
+        cfg = self.config
+        return sum(self.model.state_dims.values()) * cfg.n_obs_steps + cfg.n_action_steps * self.model.action_dim
+
+    def attach_critics(self, num_critics: int, hidden_dims) -> CriticEnsemble:
+        """Give the policy ``num_critics`` fresh critics (saved with the checkpoint; sets ``config.num_critics``
+        and ``config.critic_hidden_dims``). Used by MeanFlow Q-learning before it writes its trained critics."""
+        if self.config.image_features:
+            raise ValueError(f"the Q-learning critics take state observations only; this policy sees images "
+                             f"{list(self.config.image_features)}")
+        device = next(self.model.parameters()).device
+        self.critic = CriticEnsemble(num_critics, self.critic_in_dim, hidden_dims).to(device).requires_grad_(False)
+        self.config.num_critics, self.config.critic_hidden_dims = int(num_critics), [int(h) for h in hidden_dims]
+        return self.critic
+
+    def critic_values(self, obs: dict[str, Tensor], action_rows: Tensor) -> Tensor:
+        """The critics' values ``(num_critics, B)`` of the executed rows ``(B, n_action_steps, A)`` at the
+        prepared observations ``obs`` (``(B, n_obs_steps, D)`` per state input)."""
+        if self.critic is None:
+            raise ValueError("this dmpo checkpoint holds no critics (num_critics=0); train them with dmpo-qlearn")
+        return self.critic([obs[k] for k in self.model.input_keys], action_rows)
+
+    def _best_of_k(self, model: "DMPOModel", obs: dict[str, Tensor], noise: Tensor | None, k: int) -> Tensor:
+        """Value-guided best-of-K: ``k`` chunks per observation, the one with the highest mean critic value."""
+        b = next(iter(obs.values())).shape[0]
+        shape = (k, b, self.config.horizon, model.action_dim)
+        if noise is not None and tuple(noise.shape) != shape:
+            raise ValueError(f"with num_action_candidates={k} the noise must have shape (K, B, horizon, A) = {shape}, "
+                             f"got {tuple(noise.shape)}")
+        rep = {key: v.unsqueeze(0).expand(k, *v.shape).reshape(k * b, *v.shape[1:]) for key, v in obs.items()}
+        flat_noise = None if noise is None else noise.reshape(k * b, *shape[2:])
+        chunks = model.generate_actions(rep, noise=flat_noise, frozen=self.frozen_model,
+                                        frozen_steps=self.config.frozen_chain_steps)
+        start = self.config.n_obs_steps - 1
+        rows = chunks[:, start : start + self.config.n_action_steps]
+        q = self.critic_values(rep, rows).mean(0).reshape(k, b)
+        best = q.argmax(0)
+        return chunks.reshape(k, b, *shape[2:])[best, torch.arange(b, device=best.device)]
 
     def get_optim_params(self):
         return self.model.parameters()
@@ -305,12 +351,17 @@ class DMPOPolicy(PreTrainedPolicy):
         """Normalised action chunk ``(B, horizon, action_dim)``.
 
         Uses the observation queues when ``select_action`` has filled them, else the batch itself
-        (whose inputs may or may not carry the ``n_obs_steps`` axis).
+        (whose inputs may or may not carry the ``n_obs_steps`` axis). With ``num_action_candidates``
+        K > 1 (a checkpoint with critics) it draws K chunks per observation and returns the one the
+        critics value most (``noise``, if given, then has shape ``(K, B, horizon, action_dim)``).
         """
         if all(len(self._queues[k]) > 0 for k in self.model.input_keys) and self.model.input_keys:
             obs = {k: torch.stack(list(self._queues[k]), dim=1) for k in self.model.input_keys}
         else:
             obs = self.prepare_observation(batch)
+        k = self.config.num_action_candidates
+        if k > 1:
+            return self._best_of_k(self.inference_model, obs, noise, k)
         steps = self.config.frozen_chain_steps
         return self.inference_model.generate_actions(obs, noise=noise, frozen=self.frozen_model, frozen_steps=steps)
 

@@ -84,6 +84,7 @@ VARIANTS = {
     "camera_84": {"inputs": {**STATE, **_camera(84)}},
     "one_step_fraction_fd_dropout": {"one_step_fraction": 0.25, "target_method": "finite_difference",
                                      "dropout": 0.1},
+    "critics_best_of_3": {"num_critics": 2, "critic_hidden_dims": [16], "num_action_candidates": 3},
 }
 
 
@@ -108,7 +109,9 @@ def test_save_load_round_trip_is_exact_for_every_variant(variant, tmp_path):
     assert sd1.keys() == sd2.keys() and all(torch.equal(sd1[k], sd2[k]) for k in sd1)
     batch = _batch(cfg, b=3, seed=1)
     obs = {k: v for k, v in batch.items() if k != "action"}
-    noise = torch.randn(3, cfg.horizon, 2, generator=torch.Generator().manual_seed(2))
+    k = cfg.num_action_candidates
+    shape = (3, cfg.horizon, 2) if k == 1 else (k, 3, cfg.horizon, 2)  # best-of-K: noise of every candidate
+    noise = torch.randn(shape, generator=torch.Generator().manual_seed(2))
     a1 = policy.eval().predict_action_chunk(obs, noise=noise)
     a2 = loaded.eval().predict_action_chunk(obs, noise=noise)
     torch.testing.assert_close(a1, a2, rtol=0, atol=0)

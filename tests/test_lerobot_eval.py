@@ -52,8 +52,23 @@ def _eval(ckpt: Path, out: Path, env_args: list[str], batch_size: int = 1) -> di
 @pytest.fixture(scope="module")
 def fetch_ckpt(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("fetch")
-    record_dataset("FetchPickAndPlace-v4", tmp / "fetch", 4, seed=0, progress=False)
+    # the sparse success reward lets dmpo-qlearn train on the same recording (BC ignores rewards)
+    record_dataset("FetchPickAndPlace-v4", tmp / "fetch", 4, seed=0, reward="sparse", progress=False)
     return _train(tmp / "fetch", tmp / "train")
+
+
+@pytest.fixture(scope="module")
+def fetch_qlearn_ckpt(fetch_ckpt) -> Path:
+    """``dmpo-qlearn`` (offline then a little online) from the BC checkpoint: a checkpoint with critics."""
+    from torchrl_ext.qlearn import QLearnConfig, run
+
+    data = fetch_ckpt.parents[3] / "fetch"
+    summary = run(QLearnConfig(
+        checkpoint=str(fetch_ckpt), dataset_root=str(data), task="FetchPickAndPlace-v4",
+        output_dir=str(fetch_ckpt.parents[3] / "qlearn"), offline_steps=10, online_env_steps=16, num_envs=2,
+        env_steps_per_batch=8, batch_size=16, num_candidates=3, critic_hidden_dims=[16, 16], critic_warmup_steps=2,
+        eval_every=0, eval_episodes=1, save_every=0, progress=False))
+    return Path(summary["checkpoint"])
 
 
 @pytest.fixture(scope="module")
@@ -71,9 +86,21 @@ def test_eval_maniskill_pickcube(pick_ckpt, tmp_path):
     assert len(videos) == 2 and all(Path(v).stat().st_size > 0 for v in videos)
 
 
-def test_eval_gymnasium_robotics_fetch(fetch_ckpt, tmp_path):
+def test_eval_gymnasium_robotics_fetch_acts_best_of_k_with_the_critics_of_dmpo_qlearn(fetch_qlearn_ckpt, tmp_path):
+    """A ``dmpo-qlearn`` checkpoint (critics inside, ``num_action_candidates`` = K) loads and runs in
+    ``lerobot-eval`` as is; the policy it loads ranks K candidates with the trained critics."""
+    import torch
+
+    from lerobot_dmpo.modeling_dmpo import DMPOPolicy
+
+    cfg = json.loads((fetch_qlearn_ckpt / "config.json").read_text())
+    assert cfg["num_critics"] == 2 and cfg["num_action_candidates"] == 3
+    policy = DMPOPolicy.from_pretrained(fetch_qlearn_ckpt).eval()
+    state = torch.load(fetch_qlearn_ckpt.parent / "training_state.pt", weights_only=True)
+    trained = state["loss"]["qvalue_network_params.module.mlp.0.weight"]
+    assert all(torch.equal(net.mlp[0].weight, trained[j]) for j, net in enumerate(policy.critic.nets))
     # batch of 2 sub-envs: exercises SAME_STEP autoreset + FreezeAfterEpisodeEnd in the vector env
-    info = _eval(fetch_ckpt, tmp_path / "eval", [
+    info = _eval(fetch_qlearn_ckpt, tmp_path / "eval", [
         "--env.type=gymnasium_robotics", "--env.task=FetchPickAndPlace-v4", "--env.episode_length=25",
     ], batch_size=2)
     assert len(info["overall"]["video_paths"]) == 2

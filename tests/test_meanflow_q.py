@@ -164,8 +164,11 @@ def test_set_keys_renames_every_key():
     out = loss(td)
     assert torch.isfinite(out["loss_actor"]) and torch.isfinite(out["loss_qvalue"]) and "prio" in td.keys()
     acting = BestOfKActor(loss)
-    assert acting.out_keys == ["act"]
-    assert acting(td.select("observation.state"))["act"].shape == (8, N_EXEC, A)
+    assert acting.out_keys == ["act", "chk"]
+    acted = acting(td.select("observation.state"))
+    assert acted["act"].shape == (8, N_EXEC, A) and acted["chk"].shape == (8, acting.loss.actor_network.horizon, A)
+    window = acting.loss.actor_network.window
+    assert torch.equal(acted["chk"][:, window], acted["act"])  # the executed rows are the chunk's
 
 
 def test_offline_training_moves_the_policy_toward_the_known_best_action():

@@ -54,6 +54,7 @@ from torchrl.envs.transforms import MultiAction
 __all__ = [
     "LeRobotGymEnv",
     "LeRobotProcessorTransform",
+    "SparseSuccessReward",
     "ToyReachEnv",
     "make_base_env",
     "make_dmpo_env",
@@ -61,6 +62,7 @@ __all__ = [
 ]
 
 ELAPSED_KEY = "elapsed_steps"
+REWARDS = ("env", "sparse")
 SUCCESS_KEY = "is_success"
 
 
@@ -353,6 +355,23 @@ def _obs_image_size(policy_cfg) -> int:
     return 64
 
 
+class SparseSuccessReward(Transform):
+    """Replace the task's reward by ``1.0`` on the env step that succeeds (``is_success``) and ``0.0``
+    otherwise, per env step (before :class:`~torchrl.envs.transforms.MultiAction` sums a chunk's)."""
+
+    def __init__(self):
+        super().__init__(in_keys=[SUCCESS_KEY], out_keys=["reward"])
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        success = next_tensordict.get(SUCCESS_KEY)
+        reward = next_tensordict.get("reward")
+        next_tensordict.set("reward", success.to(reward.dtype).reshape(reward.shape))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
+
+
 def make_dmpo_env(
     task: str | Callable[[], EnvBase],
     actor,
@@ -362,6 +381,7 @@ def make_dmpo_env(
     max_episode_steps: int | None = None,
     device: str = "cpu",
     check: bool = True,
+    reward: str = "env",
     **task_kwargs: Any,
 ) -> TransformedEnv:
     """TorchRL env for fine-tuning ``actor`` (a :class:`~torchrl_ext.actors.DMPOActor` with its
@@ -374,7 +394,11 @@ def make_dmpo_env(
         num_envs / parallel: ``num_envs`` copies in a ``SerialEnv`` (or ``ParallelEnv``).
         max_episode_steps: time limit in env steps (default: the task's).
         check: verify observation keys / shapes and the action size against the policy.
+        reward: ``"env"`` (the task's reward) or ``"sparse"`` (1.0 on the step that succeeds, else 0.0:
+            the reward ``dmpo-record --reward=sparse`` stores, for Q-learning on recorded data).
     """
+    if reward not in REWARDS:
+        raise ValueError(f"reward must be one of {list(REWARDS)}, got {reward!r}")
     if actor.preprocessor is None or actor.postprocessor is None:
         raise ValueError(
             "the actor has no LeRobot processors: build it with DMPOActor.from_pretrained(...) or pass "
@@ -394,6 +418,8 @@ def make_dmpo_env(
     transforms: list[Transform] = [
         LeRobotProcessorTransform(actor.preprocessor, actor.postprocessor, obs_keys, clip=cfg.clip_sample_range)
     ]
+    if reward == "sparse":
+        transforms.append(SparseSuccessReward())
     if cfg.n_obs_steps > 1:
         transforms += _history_transforms(obs_keys, cfg.n_obs_steps)
     transforms += [

@@ -5,7 +5,7 @@ from .chain import ChainPPOLoss
 from .dmpo import BCSchedule, DMPOLoss
 from .dppo import DPPOLoss
 from .fpo import FPOLoss
-from .meanflow_q import BestOfKActor, MeanFlowQLoss, make_dmpo_qvalue
+from .meanflow_q import BestOfKActor, MeanFlowQLoss, export_critics, import_critics, make_dmpo_qvalue
 
 __all__ = ["BCSchedule", "BestOfKActor", "ChainPPOLoss", "DMPOLoss", "DPPOLoss", "FPOLoss", "MeanFlowQLoss",
-           "make_dmpo_qvalue"]
+           "export_critics", "import_critics", "make_dmpo_qvalue"]

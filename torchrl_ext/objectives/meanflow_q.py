@@ -41,37 +41,61 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey, unravel_key
 from torch import Tensor, nn
-from torchrl.modules import MLP
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import ValueEstimators, _vmap_func, dispatch_value_estimator
 
+from lerobot_dmpo.nn.critic import CriticNet
+
 from ..actors import DMPOActor
 
-__all__ = ["BestOfKActor", "MeanFlowQLoss", "make_dmpo_qvalue"]
-
-
-class _QNetwork(nn.Module):
-    """``Q(obs..., action)``: ``mlp`` on the flattened state observations and executed action rows."""
-
-    def __init__(self, mlp: nn.Module):
-        super().__init__()
-        self.mlp = mlp
-
-    def forward(self, *inputs: Tensor) -> Tensor:
-        batch = inputs[-1].shape[:-2]  # the action rows (n, A) end the inputs
-        return self.mlp(torch.cat([t.reshape(*batch, -1) for t in inputs], -1))
+__all__ = ["BestOfKActor", "MeanFlowQLoss", "export_critics", "import_critics", "make_dmpo_qvalue"]
 
 
 def make_dmpo_qvalue(actor: DMPOActor, *, hidden_sizes=(256, 256), action_key: NestedKey = "action",
                      value_key: NestedKey = "state_action_value") -> TensorDictModule:
-    """A critic ``Q(obs, executed action rows) -> value_key`` on ``actor``'s (normalised) state inputs."""
+    """A critic ``Q(obs, executed action rows) -> value_key`` on ``actor``'s (normalised) state inputs: the
+    :class:`~lerobot_dmpo.nn.critic.CriticNet` the ``dmpo`` checkpoint stores (see :func:`export_critics`)."""
     cfg = actor.config
     if cfg.image_features:
         raise ValueError(f"make_dmpo_qvalue takes state observations only; the policy sees {list(cfg.image_features)}")
-    obs_dim = sum(int(cfg.input_features[k].shape[0]) * cfg.n_obs_steps for k in actor._model_keys)
-    in_dim = obs_dim + actor.n_action_steps * actor.action_dim
-    net = _QNetwork(MLP(in_features=in_dim, out_features=1, num_cells=list(hidden_sizes), activation_class=nn.ReLU))
+    net = CriticNet(actor.policy.critic_in_dim, hidden_sizes)
     return TensorDictModule(net, in_keys=[*actor.observation_keys, action_key], out_keys=[value_key])
+
+
+def _critic_state(params: TensorDictBase) -> dict[str, Tensor]:
+    """One critic's parameters in the loss (keys ``module.mlp.*``) as a ``CriticNet`` state dict."""
+    flat = params.flatten_keys(".")
+    return {k.removeprefix("module."): v.detach().clone() for k, v in flat.items()}
+
+
+def export_critics(loss: MeanFlowQLoss, *, num_candidates: int | None = None) -> None:
+    """Write the loss's trained critics into its actor's policy (``policy.critic``, saved with the LeRobot
+    checkpoint) and set ``config.num_action_candidates`` (default: the loss's K), so that the saved policy
+    acts best-of-K under ``lerobot-eval``."""
+    policy = loss.actor_network.policy
+    net = loss.qvalue_network.module
+    critic = policy.critic
+    if critic is None or len(critic.nets) != loss.num_qvalue_nets or critic.nets[0].hidden_dims != net.hidden_dims:
+        critic = policy.attach_critics(loss.num_qvalue_nets, net.hidden_dims)
+    for j, target in enumerate(critic.nets):
+        target.load_state_dict(_critic_state(loss.qvalue_network_params[j]))
+    policy.config.num_action_candidates = int(num_candidates or loss.num_candidates)
+
+
+@torch.no_grad()
+def import_critics(loss: MeanFlowQLoss) -> bool:
+    """Start the loss's critics (and their targets) from the ones saved in its actor's policy, when the
+    checkpoint has a matching ensemble; returns whether it did."""
+    critic = loss.actor_network.policy.critic
+    net = loss.qvalue_network.module
+    if critic is None or len(critic.nets) != loss.num_qvalue_nets or critic.nets[0].hidden_dims != net.hidden_dims:
+        return False
+    for j, source in enumerate(critic.nets):
+        for name, value in source.state_dict().items():
+            key = ("module", *name.split("."))
+            loss.qvalue_network_params[j].get(key).data.copy_(value)
+            loss.target_qvalue_network_params[j].get(key).data.copy_(value)
+    return True
 
 
 class MeanFlowQLoss(LossModule):
@@ -197,25 +221,31 @@ class MeanFlowQLoss(LossModule):
         return self.qvalue_vmap(td, params).get(self.tensor_keys.value).squeeze(-1)
 
     def best_of_k(self, obs_td: TensorDictBase, *, target: bool = True, generator: torch.Generator | None = None,
-                  aggregation: str | None = None, num_candidates: int | None = None) -> tuple[Tensor, Tensor, Tensor]:
+                  aggregation: str | None = None, num_candidates: int | None = None,
+                  return_chunk: bool = False):
         """Value-guided best-of-K at ``obs_td`` (batch ``[B]``): returns the chosen executed rows ``(B, n, A)``,
         its value ``(B,)`` and the candidates' values ``(K, B)`` (``agg`` over the critics: the target
         critics with ``target=True``, ``aggregation`` default ``q_aggregation``; ``K`` default
-        ``num_candidates`` of the loss)."""
+        ``num_candidates`` of the loss); with ``return_chunk`` also the chosen whole chunk ``(B, horizon, A)``."""
         actor, k = self.actor_network, num_candidates or self.num_candidates
         batch = obs_td.batch_size
         n = batch.numel()
         noise = torch.randn((k * n, actor.horizon, actor.action_dim), generator=generator)
         noise = noise.to(actor.model_device)
         rep = obs_td.select(*actor.observation_keys).reshape(-1).expand(k, n).reshape(k * n)
-        rows = self._chunks(rep, noise)[:, actor.window]
+        chunks = self._chunks(rep, noise)
+        rows = chunks[:, actor.window]
         params = self.target_qvalue_network_params if target else self.qvalue_network_params
         q = self._q(rep, rows, params).reshape(-1, k, n)
         agg = aggregation or self.q_aggregation
         q = q.min(0).values if agg == "min" else q.mean(0)
         best, idx = q.argmax(0), torch.arange(n)
         chosen = rows.reshape(k, n, *rows.shape[1:])[best, idx]
-        return chosen.reshape(*batch, *chosen.shape[1:]), q[best, idx].reshape(batch), q.reshape(k, *batch)
+        out = (chosen.reshape(*batch, *chosen.shape[1:]), q[best, idx].reshape(batch), q.reshape(k, *batch))
+        if return_chunk:
+            chunk = chunks.reshape(k, n, *chunks.shape[1:])[best, idx]
+            out = (*out, chunk.reshape(*batch, *chunk.shape[1:]))
+        return out
 
     def mfi_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict[str, Tensor]]:
         """Per-sample MeanFlow identity loss ``(B,)`` of the actor on the dataset chunk (``chunk`` key)."""
@@ -282,18 +312,22 @@ class MeanFlowQLoss(LossModule):
 
 class BestOfKActor(TensorDictModuleBase):
     """Act with value-guided best-of-K: ``num_candidates`` one-step chunks, the one ``loss``'s critics value
-    most (mean over the ensemble) is executed; writes the actor's ``action`` (executed rows)."""
+    most (mean over the ensemble, as the saved LeRobot policy ranks them) is executed; writes the actor's
+    ``action`` (executed rows) and the loss's ``chunk`` key (the chosen whole chunk, the MeanFlow identity
+    loss's target when the transition is replayed)."""
 
     def __init__(self, loss: MeanFlowQLoss, *, num_candidates: int | None = None):
         super().__init__()
         self.__dict__["loss"] = loss
         self.num_candidates = num_candidates or loss.num_candidates
         self.in_keys = list(loss.actor_network.observation_keys)
-        self.out_keys = [loss.tensor_keys.action]
+        self.out_keys = [loss.tensor_keys.action, loss.tensor_keys.chunk]
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         loss = self.__dict__["loss"]
-        rows, _, _ = loss.best_of_k(tensordict, target=False, aggregation="mean", num_candidates=self.num_candidates)
+        rows, _, _, chunk = loss.best_of_k(tensordict, target=False, aggregation="mean",
+                                           num_candidates=self.num_candidates, return_chunk=True)
         tensordict.set(loss.tensor_keys.action, rows)
+        tensordict.set(loss.tensor_keys.chunk, chunk)
         return tensordict
