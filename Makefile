@@ -12,7 +12,7 @@ export WANDB_MODE ?= disabled
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-finetune bench-one-step bench-bc bench-compare bench-faults bench-long bench-scale clean
+.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-finetune bench-one-step bench-bc bench-compare bench-faults bench-long bench-scale bench-qlearn clean
 
 install: $(STAMP)
 
@@ -65,6 +65,11 @@ bench-long: $(STAMP)
 ## BC samples/s with 1 and 2 torchrun processes, PPO env steps/s with 1 and 2 collector workers (minutes).
 bench-scale: $(STAMP)
 	$(VENV)/bin/python examples/benchmarks/scale.py --out outputs/benchmarks/scale
+
+## Mixed-quality data: DMPO BC vs MeanFlow Q-learning (offline, + online) vs TorchRL's FQLLoss, best-of-K 1/5/10 (about an hour).
+QLEARN_ARGS ?=
+bench-qlearn: $(STAMP)
+	$(VENV)/bin/python examples/benchmarks/qlearning.py --out outputs/benchmarks/qlearning $(QLEARN_ARGS)
 
 ## DMPO beside flow matching, diffusion (DDIM/DDPM), D2PPO, DPPO, FPO and Gaussian PPO (hours on this CPU).
 COMPARE_ARGS ?= --ft-seeds 0,1

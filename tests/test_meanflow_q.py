@@ -213,3 +213,31 @@ def test_offline_training_moves_the_policy_toward_the_known_best_action():
     print(f"mean |a - a*| of the one-step policy: {before:.3f} -> {after:.3f}")
     # the data's own mean |a - a*| is ~0.47 (0.3 x 0.08 + 0.7 x 0.625): the policy ends well inside the good mode
     assert after < 0.3 and after < 0.5 * before, (before, after)
+
+
+def test_bc_weight_pulls_the_one_step_map_back_to_the_frozen_starting_policy():
+    # beta dominates the actor loss (alpha fixed tiny; the known critic's term is O(1)): its step lowers bc_mse
+    actor, loss = _known_q_loss(bc_weight=1e4, fixed_alpha=True, alpha_init=1e-8)
+    td = _batch()
+    out = loss(td)
+    assert float(out["bc_mse"]) == 0.0  # the actor starts as the reference
+    with torch.no_grad():
+        for p in actor.model.velocity.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    torch.manual_seed(3)
+    moved = loss(td)
+    assert float(moved["bc_mse"]) > 1e-4
+    loss.zero_grad()
+    moved["loss_actor"].backward()
+    params = [p for p in actor.model.velocity.parameters() if p.grad is not None]
+    norm = torch.sqrt(sum(p.grad.square().sum() for p in params))
+    with torch.no_grad():
+        for p in params:
+            p.sub_(5e-2 * p.grad / norm)  # a short normalised step along -grad
+    torch.manual_seed(3)
+    after = float(loss(td)["bc_mse"])
+    print(f"bc_mse {float(moved['bc_mse']):.5f} -> {after:.5f}")
+    assert after < 0.9 * float(moved["bc_mse"])
+    assert all(not p.requires_grad for p in loss.reference_network.parameters())
+    with pytest.raises(ValueError, match="bc_weight"):
+        _known_q_loss(bc_weight=-1.0)

@@ -160,7 +160,7 @@ def test_dataset_transitions_match_the_recording_by_hand(mixed):
     n_success = sum(bool(success[np.flatnonzero(ep == e)[-1]]) for e in np.unique(ep))
     assert 0 < n_success < len(np.unique(ep))  # both kinds of episodes are in the data
     for j, (idx, t, m, ended) in enumerate(expected):
-        def at(k):
+        def at(k, idx=idx):
             return idx[min(max(k, 0), len(idx) - 1)]
 
         hist = torch.stack([s_n[at(t - 1)], s_n[at(t)]])

@@ -97,7 +97,8 @@ class QLearnConfig:
     fixed_alpha: bool = False
     mfi_target_ratio: float = 1.5
     q_aggregation: str = "min"  # min | mean over the target critics
-    normalize_q_loss: bool = False
+    normalize_q_loss: bool = True  # the actor's -Q divided by its mean |Q| (the Q scale then does not set beta's)
+    bc_weight: float = 10.0  # beta of ||a_theta(s, e) - a_ref(s, e)||^2 to the frozen starting policy (mfq; README)
     gamma: float = 0.99  # per env step (a decision of n_action_steps steps discounts gamma ** n_action_steps)
     tau: float = 0.005  # soft update of the target critics
     actor_lr: float = 1e-4
@@ -108,6 +109,7 @@ class QLearnConfig:
 
     # loss (fql)
     fql_alpha: float = 10.0  # distillation weight
+    fql_lr: float = 3e-4  # Adam step of the flow and the student (the critics use critic_lr), as FQL's recipe
     fql_flow_steps: int = 10
     fql_hidden_dims: list[int] = field(default_factory=lambda: [256, 256, 256, 256])
 
@@ -115,6 +117,7 @@ class QLearnConfig:
     eval_every: int = 2000
     eval_episodes: int = 20
     eval_candidates: list[int] = field(default_factory=lambda: [1])  # also evaluate best-of-K with these K (mfq)
+    eval_at_start: bool = True  # evaluate before the first gradient step (the starting policy)
     save_every: int = 5000
     progress: bool = True
 
@@ -133,7 +136,7 @@ class QLearnConfig:
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"--{name} must be >= 0, got {getattr(self, name)}")
         for name in ("actor_lr", "critic_lr", "alpha_lr", "alpha_init", "mfi_target_ratio", "max_grad_norm",
-                     "updates_per_decision", "fql_alpha"):
+                     "updates_per_decision", "fql_alpha", "fql_lr"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"--{name} must be > 0, got {getattr(self, name)}")
         if not 0.0 <= self.gamma <= 1.0 or not 0.0 < self.tau <= 1.0:
@@ -306,7 +309,7 @@ def _param_groups(cfg: QLearnConfig, loss) -> list[dict[str, Any]]:
     actor_params = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
     if cfg.algo == "fql":
         actor_params += [p for p in loss.flow_policy_params.values(True, True) if p.requires_grad]
-    groups.append({"params": actor_params, "lr": cfg.actor_lr, "name": "actor"})
+    groups.append({"params": actor_params, "lr": cfg.fql_lr if cfg.algo == "fql" else cfg.actor_lr, "name": "actor"})
     groups.append({"params": list(loss.qvalue_network_params.values(True, True)), "lr": cfg.critic_lr,
                    "name": "critic"})
     if cfg.algo == "mfq" and not cfg.fixed_alpha:
@@ -437,7 +440,7 @@ def run(cfg: QLearnConfig) -> dict[str, Any]:
                              num_candidates=cfg.num_candidates, alpha_init=cfg.alpha_init,
                              mfi_target_ratio=cfg.mfi_target_ratio, fixed_alpha=cfg.fixed_alpha,
                              q_aggregation=cfg.q_aggregation, normalize_q_loss=cfg.normalize_q_loss,
-                             gamma=cfg.gamma ** n_exec)
+                             bc_weight=cfg.bc_weight, gamma=cfg.gamma ** n_exec)
         if state is None:
             import_critics(loss)  # a checkpoint that already holds critics continues with them
         acting = BestOfKActor(loss)
@@ -500,7 +503,7 @@ def run(cfg: QLearnConfig) -> dict[str, Any]:
         finally:
             loss.train()
 
-    if state is None:
+    if state is None and cfg.eval_at_start:
         ev = evaluate()
         history["initial_eval"] = ev
         log({"grad_steps": 0, "env_steps": 0, "phase": "offline", "wall_s": 0.0, **ev})

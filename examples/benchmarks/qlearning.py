@@ -12,9 +12,10 @@ Stages (each is skipped when its output exists, so an interrupted run continues)
 4. ``dmpo-qlearn --algo=fql`` (TorchRL's FQLLoss, MLPs from scratch): the BC stage's gradient steps plus the
    same offline steps (equal total gradient steps), then online for the same env steps.
 5. Evaluation on ``--eval_episodes`` held-out episodes (env seeds 1,000,000+, disjoint from the recording
-   and from the online envs): ``lerobot-eval`` for the BC and MeanFlow Q-learning LeRobot checkpoints
-   (best-of-K at K = 1, 5, 10 through ``--policy.num_action_candidates``), ``dmpo-qlearn``'s own final
-   evaluation (the same seeds and env) for FQL. Wilson 95% intervals.
+   and from the online envs): ``dmpo-qlearn``'s own evaluation at the end of each phase (best-of-K at
+   K = 1, 5, 10 for MeanFlow Q-learning; FQL's student), ``lerobot-eval`` for the BC checkpoint and, as a
+   cross-check that the saved checkpoint acts the same, for the final MeanFlow Q-learning checkpoint
+   (best-of-K as saved). Wilson 95% intervals.
 6. Latency: ms per action chunk for every row's policy, measured side by side in this process on the
    same observations (batch 1, one thread).
 
@@ -44,15 +45,16 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--noise_std", type=float, default=0.5)
     p.add_argument("--bc_steps", type=int, default=3000)
     p.add_argument("--bc_batch", type=int, default=64)
-    p.add_argument("--offline_steps", type=int, default=5000)
-    p.add_argument("--online_env_steps", type=int, default=20000)
+    p.add_argument("--offline_steps", type=int, default=3000)
+    p.add_argument("--online_env_steps", type=int, default=8000)
     p.add_argument("--batch_size", type=int, default=256)
     p.add_argument("--num_candidates", type=int, default=5)
     p.add_argument("--candidates", default="1,5,10", help="K values of the best-of-K study")
     p.add_argument("--eval_episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mfq_args", default="", help="extra dmpo-qlearn options for mfq (space separated)")
-    p.add_argument("--fql_args", default="", help="extra dmpo-qlearn options for fql (space separated)")
+    p.add_argument("--fql_args", default="--critic_warmup_steps=0 --normalize_q_loss=false",
+                   help="extra dmpo-qlearn options for fql (space separated; default: FQL's recipe, no warm-up)")
     p.add_argument("--jobs", type=int, default=2, help="mfq and fql run side by side when 2")
     p.add_argument("--out", default=str(OUT))
     p.add_argument("--overwrite", action="store_true")
@@ -88,8 +90,8 @@ def qlearn_cmd(args, algo: str, ckpt: Path, data: Path, run_dir: Path, offline: 
     return ["dmpo-qlearn", f"--algo={algo}", f"--checkpoint={ckpt}", f"--dataset_root={data}", f"--task={args.task}",
             f"--output_dir={run_dir}", f"--offline_steps={offline}", f"--online_env_steps={online}",
             f"--batch_size={args.batch_size}", f"--num_candidates={args.num_candidates}", f"--seed={args.seed}",
-            f"--eval_episodes={args.eval_episodes}", f"--eval_every={max(offline // 5, 1)}",
-            f"--save_every={offline}", "--progress=false", *extra.split()]
+            f"--eval_episodes={args.eval_episodes}", "--eval_every=0", "--eval_at_start=false",
+            f"--eval_candidates=[{args.candidates}]", f"--save_every={offline}", "--progress=false", *extra.split()]
 
 
 def qlearn(args, algo: str, ckpt: Path, data: Path, out: Path, offline: int, extra: str) -> dict:
@@ -214,20 +216,23 @@ def main() -> None:
     bc_info = lerobot_eval(args, str(bc_ckpt), data, out, "bc", None)
     rows.append(_row("DMPO BC (one step)", bc_info["n_success"], n, grad_steps=args.bc_steps, env_steps=0, nfe=1,
                      evaluator="lerobot-eval", key=("bc", 1), short="BC"))
-    for phase, steps in (("offline", 0), ("online", args.online_env_steps)):
-        ckpt = str(Path(mfq[f"{phase}_checkpoint"]) / "pretrained_model") if phase == "offline" else mfq["online_checkpoint"]
-        for k in ks if phase == "offline" else sorted({1, args.num_candidates}):
-            info = lerobot_eval(args, ckpt, data, out, f"mfq_{phase}_k{k}", k)
-            rows.append(_row(f"MeanFlow Q-learning {phase}, best-of-{k}", info["n_success"], n,
+    for phase in ("offline", "online"):
+        ev = mfq[phase]["final_eval"]
+        for k in ks:
+            key = "eval" if k == args.num_candidates else f"eval_best_of_{k}"
+            rows.append(_row(f"MeanFlow Q-learning {phase}, best-of-{k}", round(ev[f"{key}_success"] * n), n,
                              grad_steps=args.bc_steps + mfq[phase]["grad_steps"], env_steps=mfq[phase]["env_steps"],
-                             nfe=k, evaluator="lerobot-eval", key=(f"mfq_{phase}", k), checkpoint=ckpt,
-                             short=f"MFQ {phase[:3]} K{k}"))
+                             nfe=k, evaluator="dmpo-qlearn", key=("mfq", k), short=f"MFQ {phase[:3]} K{k}"))
+    info = lerobot_eval(args, mfq["online_checkpoint"], data, out, "mfq_online_saved", None)
+    rows.append(_row(f"MeanFlow Q-learning online, saved checkpoint (best-of-{args.num_candidates})",
+                     info["n_success"], n, grad_steps=args.bc_steps + mfq["online"]["grad_steps"],
+                     env_steps=mfq["online"]["env_steps"], nfe=args.num_candidates, evaluator="lerobot-eval",
+                     key=("mfq", args.num_candidates), short=f"MFQ on K{args.num_candidates} (lerobot-eval)"))
     for phase in ("offline", "online"):
         ev = fql[phase]["final_eval"]
         rows.append(_row(f"FQL (TorchRL FQLLoss) {phase}", round(ev["eval_success"] * n), n,
                          grad_steps=fql[phase]["grad_steps"], env_steps=fql[phase]["env_steps"], nfe=1,
-                         evaluator="dmpo-qlearn (same seeds)", key=("fql", 1),
-                         short=f"FQL {phase[:3]}"))
+                         evaluator="dmpo-qlearn", key=("fql", 1), short=f"FQL {phase[:3]}"))
     lat_in = {"bc": (str(bc_ckpt), 1)}
     for k in ks:
         lat_in[f"mfq_k{k}"] = (str(Path(mfq["offline_checkpoint"]) / "pretrained_model"), k)

@@ -33,6 +33,7 @@ this package take them), ``chunk`` (dataset chunk for ``L_MFI``), ``value``, ``r
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -116,6 +117,11 @@ class MeanFlowQLoss(LossModule):
         fixed_alpha: keep ``alpha`` at ``alpha_init`` (``loss_alpha`` is then 0 and has no gradient).
         q_aggregation: ``min`` (default) or ``mean`` over the target critics in the TD target.
         normalize_q_loss: divide the actor's Q term by its detached mean magnitude (False).
+        bc_weight: weight ``beta`` of ``||a_theta(s, e) - a_ref(s, e)||^2`` (mean over the chunk, the same
+            noise ``e``) to a frozen copy of the starting one-step policy ``a_ref`` (0: off, the method's plain
+            ``-Q + alpha L_MFI``). The MeanFlow identity loss averages over many ``(t, r)`` intervals and
+            barely constrains the one-jump map ``u(e, 1, 0)`` that acts, so on its own it lets ``-Q`` move
+            the acting policy far off the data (see the README's Q-learning evidence).
         gamma: discount per macro step (default ``0.99 ** n_action_steps``).
         reduction: ``mean`` | ``sum`` | ``none``.
     """
@@ -146,7 +152,8 @@ class MeanFlowQLoss(LossModule):
     def __init__(self, actor_network: DMPOActor, qvalue_network: TensorDictModule, *, num_qvalue_nets: int = 2,
                  num_candidates: int = 5, alpha_init: float = 1.0, mfi_target: float | None = None,
                  mfi_target_ratio: float = 1.5, fixed_alpha: bool = False, q_aggregation: str = "min",
-                 normalize_q_loss: bool = False, gamma: float | None = None, reduction: str = "mean"):
+                 normalize_q_loss: bool = False, bc_weight: float = 0.0, gamma: float | None = None,
+                 reduction: str = "mean"):
         super().__init__()
         if not isinstance(actor_network, DMPOActor):
             raise TypeError(f"actor_network must be a DMPOActor, got {type(actor_network).__name__}")
@@ -154,8 +161,13 @@ class MeanFlowQLoss(LossModule):
             raise ValueError(f"q_aggregation must be 'min' or 'mean', got {q_aggregation!r}")
         if num_candidates < 1 or num_qvalue_nets < 1:
             raise ValueError(f"num_candidates and num_qvalue_nets must be >= 1, got {num_candidates}, {num_qvalue_nets}")
+        if bc_weight < 0:
+            raise ValueError(f"bc_weight must be >= 0, got {bc_weight}")
         if alpha_init <= 0 or mfi_target_ratio <= 0:
             raise ValueError(f"alpha_init and mfi_target_ratio must be > 0, got {alpha_init}, {mfi_target_ratio}")
+        self.bc_weight = float(bc_weight)
+        # the frozen starting policy (before convert_to_functional: a copy of real weights)
+        self.reference_network = copy.deepcopy(actor_network.model).requires_grad_(False).eval() if bc_weight else None
         self.convert_to_functional(actor_network, "actor_network")
         self.convert_to_functional(qvalue_network, "qvalue_network", num_qvalue_nets, create_target_params=True)
         self.num_qvalue_nets, self.num_candidates = num_qvalue_nets, num_candidates
@@ -264,15 +276,25 @@ class MeanFlowQLoss(LossModule):
         n = tensordict.batch_size.numel()
         noise = torch.randn((n, actor.horizon, actor.action_dim), device=actor.model_device)
         flat = tensordict.reshape(-1)
-        rows = self._chunks(flat, noise, straight_through=True)[:, actor.window]
+        chunk = self._chunks(flat, noise, straight_through=True)
+        rows = chunk[:, actor.window]
         q = self._q(flat, rows, self.qvalue_network_params.detach()).mean(0)  # critics frozen for the actor
         q_loss = -q
         if self.normalize_q_loss:
             q_loss = q_loss / q.detach().abs().mean().clamp_min(1e-6)
         mfi, _ = self.mfi_loss(flat)
         loss = q_loss + self.alpha * mfi
+        info = {"q_policy": q.detach().mean(), "q_loss": q_loss.detach().mean()}
+        if self.reference_network is not None:
+            with torch.no_grad():
+                ref = self.reference_network
+                obs, _ = actor._observations(flat)
+                z_ref = actor.chain().mean_path(ref.u_fn(ref.encode(obs)), noise).clamp(-actor.clip, actor.clip)
+            dist = (chunk - z_ref).square().flatten(1).mean(-1)
+            loss = loss + self.bc_weight * dist
+            info["bc_mse"] = dist.detach().mean()
         loss = self.reduce_loss(loss.reshape(tensordict.batch_size), tensordict)
-        return loss, mfi.detach(), {"q_policy": q.detach().mean(), "q_loss": q_loss.detach().mean()}
+        return loss, mfi.detach(), info
 
     def qvalue_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict[str, Tensor]]:
         keys = self.tensor_keys
