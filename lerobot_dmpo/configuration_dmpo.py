@@ -77,7 +77,7 @@ class DMPOConfig(PreTrainedConfig):
             ``min(ema_decay, (1 + n) / (ema_warmup + n))``.
         exploration_sigma_min / exploration_sigma_max: bounds of the learned exploration std used by
             PPO fine-tuning (normalised action units); unused in behaviour cloning.
-        num_critics / critic_hidden_dims: the state-action critics ``Q(s, a)`` the checkpoint holds
+        num_critics / critic_hidden_dims / critic_layer_norm: the state-action critics ``Q(s, a)`` the checkpoint holds
             (0: none; MeanFlow Q-learning, ``dmpo-qlearn``, writes them; state observations only).
         num_action_candidates: value-guided best-of-K when acting: draw K one-step chunks and
             execute the one the critics value most (mean over the ensemble); 1 = the plain policy
@@ -155,6 +155,7 @@ class DMPOConfig(PreTrainedConfig):
     # Q-learning critics (written by dmpo-qlearn) and best-of-K acting
     num_critics: int = 0
     critic_hidden_dims: list[int] = field(default_factory=lambda: [256, 256])
+    critic_layer_norm: bool = True
     num_action_candidates: int = 1
 
     # Training presets

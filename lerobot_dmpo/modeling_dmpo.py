@@ -210,7 +210,7 @@ class DMPOPolicy(PreTrainedPolicy):
         self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
         self.critic: CriticEnsemble | None = None
         if config.num_critics:
-            self.attach_critics(config.num_critics, config.critic_hidden_dims)
+            self.attach_critics(config.num_critics, config.critic_hidden_dims, config.critic_layer_norm)
         self.frozen_model: DMPOModel | None = None
         if config.frozen_chain_steps:
             self.frozen_model = self._frozen_copy()
@@ -265,15 +265,17 @@ class DMPOPolicy(PreTrainedPolicy):
         cfg = self.config
         return sum(self.model.state_dims.values()) * cfg.n_obs_steps + cfg.n_action_steps * self.model.action_dim
 
-    def attach_critics(self, num_critics: int, hidden_dims) -> CriticEnsemble:
-        """Give the policy ``num_critics`` fresh critics (saved with the checkpoint; sets ``config.num_critics``
-        and ``config.critic_hidden_dims``). Used by MeanFlow Q-learning before it writes its trained critics."""
+    def attach_critics(self, num_critics: int, hidden_dims, layer_norm: bool = True) -> CriticEnsemble:
+        """Give the policy ``num_critics`` fresh critics (saved with the checkpoint; sets ``config.num_critics``,
+        ``config.critic_hidden_dims`` and ``config.critic_layer_norm``). Used by MeanFlow Q-learning before it writes its trained critics."""
         if self.config.image_features:
             raise ValueError(f"the Q-learning critics take state observations only; this policy sees images "
                              f"{list(self.config.image_features)}")
         device = next(self.model.parameters()).device
-        self.critic = CriticEnsemble(num_critics, self.critic_in_dim, hidden_dims).to(device).requires_grad_(False)
+        self.critic = CriticEnsemble(num_critics, self.critic_in_dim, hidden_dims, layer_norm).to(device)
+        self.critic.requires_grad_(False)
         self.config.num_critics, self.config.critic_hidden_dims = int(num_critics), [int(h) for h in hidden_dims]
+        self.config.critic_layer_norm = bool(layer_norm)
         return self.critic
 
     def critic_values(self, obs: dict[str, Tensor], action_rows: Tensor) -> Tensor:

@@ -93,6 +93,7 @@ class QLearnConfig:
     num_candidates: int = 5  # K of the best-of-K targets and of acting
     num_critics: int = 2
     critic_hidden_dims: list[int] = field(default_factory=lambda: [256, 256])
+    critic_layer_norm: bool = True  # LayerNorm in the critics (without it they diverged online; README)
     alpha_init: float = 1.0
     fixed_alpha: bool = False
     mfi_target_ratio: float = 1.5
@@ -436,7 +437,8 @@ def run(cfg: QLearnConfig) -> dict[str, Any]:
     n_exec = actor.n_action_steps
     if cfg.algo == "mfq":
         hidden = cfg.critic_hidden_dims
-        loss = MeanFlowQLoss(actor, make_dmpo_qvalue(actor, hidden_sizes=hidden), num_qvalue_nets=cfg.num_critics,
+        qvalue = make_dmpo_qvalue(actor, hidden_sizes=hidden, layer_norm=cfg.critic_layer_norm)
+        loss = MeanFlowQLoss(actor, qvalue, num_qvalue_nets=cfg.num_critics,
                              num_candidates=cfg.num_candidates, alpha_init=cfg.alpha_init,
                              mfi_target_ratio=cfg.mfi_target_ratio, fixed_alpha=cfg.fixed_alpha,
                              q_aggregation=cfg.q_aggregation, normalize_q_loss=cfg.normalize_q_loss,

@@ -17,21 +17,24 @@ __all__ = ["CriticEnsemble", "CriticNet"]
 
 
 class CriticNet(nn.Module):
-    """One critic: a ReLU MLP on ``cat(flatten(obs_1), ..., flatten(action_rows))`` -> ``(..., 1)``.
+    """One critic: an MLP (Linear -> LayerNorm -> ReLU per hidden layer; without the LayerNorm when
+    ``layer_norm=False``) on ``cat(flatten(obs_1), ..., flatten(action_rows))`` -> ``(..., 1)``. The LayerNorm
+    bounds the features the value head extrapolates from: without it the critics diverged in the online phase
+    of MeanFlow Q-learning (see the README), as in other off-policy methods that add it (FQL's critics have it).
 
     ``forward(*inputs)``: the observation tensors then the executed rows ``(..., n_action_steps, A)``;
     the batch shape is read from the last input (everything after it is flattened).
     """
 
-    def __init__(self, in_dim: int, hidden_dims: Sequence[int]):
+    def __init__(self, in_dim: int, hidden_dims: Sequence[int], layer_norm: bool = True):
         super().__init__()
         if in_dim < 1 or not hidden_dims or any(int(h) < 1 for h in hidden_dims):
             raise ValueError(f"CriticNet needs in_dim >= 1 and positive hidden_dims, got {in_dim}, {list(hidden_dims)}")
-        self.in_dim, self.hidden_dims = int(in_dim), [int(h) for h in hidden_dims]
+        self.in_dim, self.hidden_dims, self.layer_norm = int(in_dim), [int(h) for h in hidden_dims], bool(layer_norm)
         layers: list[nn.Module] = []
         width = self.in_dim
         for h in self.hidden_dims:
-            layers += [nn.Linear(width, h), nn.ReLU()]
+            layers += [nn.Linear(width, h), *([nn.LayerNorm(h)] if layer_norm else []), nn.ReLU()]
             width = h
         layers.append(nn.Linear(width, 1))
         self.mlp = nn.Sequential(*layers)
@@ -48,11 +51,11 @@ class CriticNet(nn.Module):
 class CriticEnsemble(nn.Module):
     """``num_critics`` independent :class:`CriticNet`; ``forward`` returns their values ``(num_critics, *batch)``."""
 
-    def __init__(self, num_critics: int, in_dim: int, hidden_dims: Sequence[int]):
+    def __init__(self, num_critics: int, in_dim: int, hidden_dims: Sequence[int], layer_norm: bool = True):
         super().__init__()
         if num_critics < 1:
             raise ValueError(f"num_critics must be >= 1, got {num_critics}")
-        self.nets = nn.ModuleList(CriticNet(in_dim, hidden_dims) for _ in range(num_critics))
+        self.nets = nn.ModuleList(CriticNet(in_dim, hidden_dims, layer_norm) for _ in range(num_critics))
 
     def forward(self, obs: Sequence[Tensor], action_rows: Tensor) -> Tensor:
         return torch.stack([net(*obs, action_rows).squeeze(-1) for net in self.nets])

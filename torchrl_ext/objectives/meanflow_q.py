@@ -52,14 +52,14 @@ from ..actors import DMPOActor
 __all__ = ["BestOfKActor", "MeanFlowQLoss", "export_critics", "import_critics", "make_dmpo_qvalue"]
 
 
-def make_dmpo_qvalue(actor: DMPOActor, *, hidden_sizes=(256, 256), action_key: NestedKey = "action",
-                     value_key: NestedKey = "state_action_value") -> TensorDictModule:
+def make_dmpo_qvalue(actor: DMPOActor, *, hidden_sizes=(256, 256), layer_norm: bool = True,
+                     action_key: NestedKey = "action", value_key: NestedKey = "state_action_value") -> TensorDictModule:
     """A critic ``Q(obs, executed action rows) -> value_key`` on ``actor``'s (normalised) state inputs: the
     :class:`~lerobot_dmpo.nn.critic.CriticNet` the ``dmpo`` checkpoint stores (see :func:`export_critics`)."""
     cfg = actor.config
     if cfg.image_features:
         raise ValueError(f"make_dmpo_qvalue takes state observations only; the policy sees {list(cfg.image_features)}")
-    net = CriticNet(actor.policy.critic_in_dim, hidden_sizes)
+    net = CriticNet(actor.policy.critic_in_dim, hidden_sizes, layer_norm)
     return TensorDictModule(net, in_keys=[*actor.observation_keys, action_key], out_keys=[value_key])
 
 
@@ -69,6 +69,13 @@ def _critic_state(params: TensorDictBase) -> dict[str, Tensor]:
     return {k.removeprefix("module."): v.detach().clone() for k, v in flat.items()}
 
 
+def _same_critics(critic, loss: MeanFlowQLoss) -> bool:
+    """Whether the policy's ensemble has the loss's critics' architecture and size."""
+    net = loss.qvalue_network.module
+    return (critic is not None and len(critic.nets) == loss.num_qvalue_nets
+            and (critic.nets[0].hidden_dims, critic.nets[0].layer_norm) == (net.hidden_dims, net.layer_norm))
+
+
 def export_critics(loss: MeanFlowQLoss, *, num_candidates: int | None = None) -> None:
     """Write the loss's trained critics into its actor's policy (``policy.critic``, saved with the LeRobot
     checkpoint) and set ``config.num_action_candidates`` (default: the loss's K), so that the saved policy
@@ -76,8 +83,8 @@ def export_critics(loss: MeanFlowQLoss, *, num_candidates: int | None = None) ->
     policy = loss.actor_network.policy
     net = loss.qvalue_network.module
     critic = policy.critic
-    if critic is None or len(critic.nets) != loss.num_qvalue_nets or critic.nets[0].hidden_dims != net.hidden_dims:
-        critic = policy.attach_critics(loss.num_qvalue_nets, net.hidden_dims)
+    if not _same_critics(critic, loss):
+        critic = policy.attach_critics(loss.num_qvalue_nets, net.hidden_dims, net.layer_norm)
     for j, target in enumerate(critic.nets):
         target.load_state_dict(_critic_state(loss.qvalue_network_params[j]))
     policy.config.num_action_candidates = int(num_candidates or loss.num_candidates)
@@ -88,8 +95,7 @@ def import_critics(loss: MeanFlowQLoss) -> bool:
     """Start the loss's critics (and their targets) from the ones saved in its actor's policy, when the
     checkpoint has a matching ensemble; returns whether it did."""
     critic = loss.actor_network.policy.critic
-    net = loss.qvalue_network.module
-    if critic is None or len(critic.nets) != loss.num_qvalue_nets or critic.nets[0].hidden_dims != net.hidden_dims:
+    if not _same_critics(critic, loss):
         return False
     for j, source in enumerate(critic.nets):
         for name, value in source.state_dict().items():
