@@ -214,7 +214,7 @@ def main() -> None:
     n = args.eval_episodes
     rows = []
     bc_info = lerobot_eval(args, str(bc_ckpt), data, out, "bc", None)
-    rows.append(_row("DMPO BC (one step)", bc_info["n_success"], n, grad_steps=args.bc_steps, env_steps=0, nfe=1,
+    rows.append(_row("DMPO BC (one step)", bc_info["successes"], n, grad_steps=args.bc_steps, env_steps=0, nfe=1,
                      evaluator="lerobot-eval", key=("bc", 1), short="BC"))
     for phase in ("offline", "online"):
         ev = mfq[phase]["final_eval"]
@@ -225,7 +225,7 @@ def main() -> None:
                              nfe=k, evaluator="dmpo-qlearn", key=("mfq", k), short=f"MFQ {phase[:3]} K{k}"))
     info = lerobot_eval(args, mfq["online_checkpoint"], data, out, "mfq_online_saved", None)
     rows.append(_row(f"MeanFlow Q-learning online, saved checkpoint (best-of-{args.num_candidates})",
-                     info["n_success"], n, grad_steps=args.bc_steps + mfq["online"]["grad_steps"],
+                     info["successes"], n, grad_steps=args.bc_steps + mfq["online"]["grad_steps"],
                      env_steps=mfq["online"]["env_steps"], nfe=args.num_candidates, evaluator="lerobot-eval",
                      key=("mfq", args.num_candidates), short=f"MFQ on K{args.num_candidates} (lerobot-eval)"))
     for phase in ("offline", "online"):
