@@ -510,7 +510,7 @@ def run(cfg: QLearnConfig) -> dict[str, Any]:
         history["initial_eval"] = ev
         log({"grad_steps": 0, "env_steps": 0, "phase": "offline", "wall_s": 0.0, **ev})
 
-    def update(phase: str) -> dict[str, float]:
+    def update() -> dict[str, float]:
         nonlocal grad_steps
         batch = buffer.sample().to(cfg.device)
         if flatten is not None:
@@ -548,7 +548,7 @@ def run(cfg: QLearnConfig) -> dict[str, Any]:
     try:
         # offline
         while grad_steps < cfg.offline_steps:
-            row = {"phase": "offline", **update("offline")}
+            row = {"phase": "offline", **update()}
             row.update(grad_steps=grad_steps, env_steps=env_steps)
             checkpoint_and_eval(row)
             bar.update(1)
@@ -573,7 +573,7 @@ def run(cfg: QLearnConfig) -> dict[str, Any]:
                         train = {"train_success": float(flat["next", "is_success"].squeeze(-1)[done].float().mean()),
                                  "train_episodes": int(done.sum())}
                     for _ in range(max(1, round(cfg.updates_per_decision * flat.numel()))):
-                        row = {"phase": "online", **update("online")}
+                        row = {"phase": "online", **update()}
                         row.update(grad_steps=grad_steps, env_steps=env_steps, **train)
                         train = {}
                         checkpoint_and_eval(row)

@@ -219,16 +219,18 @@ class MeanFlowQLoss(LossModule):
                                  weights=self._maybe_get_priority_weight(tensordict))
 
     # -- pieces ----------------------------------------------------------------------------------
-    def _chunks(self, obs_td: TensorDictBase, noise: Tensor, *, straight_through: bool = False) -> Tensor:
+    def _chunks(self, obs_td: TensorDictBase, noise: Tensor, *, straight_through: bool = False,
+                model: nn.Module | None = None) -> Tensor:
         """One-step (``num_steps``, noise-free MeanFlow jumps) chunks ``(N, horizon, A)`` from ``noise`` with
-        the current actor parameters, clamped to the action range. ``straight_through``: the clamp passes
-        gradients as the identity, so an action pushed past the range still gets the critic's gradient
-        back into it (a plain clamp would zero it and leave the policy stuck at the boundary)."""
+        the current actor parameters (or with ``model``, e.g. the frozen reference), clamped to the action
+        range. ``straight_through``: the clamp passes gradients as the identity, so an action pushed past the
+        range still gets the critic's gradient back into it (a plain clamp would zero it and leave the policy
+        stuck at the boundary)."""
         actor = self.actor_network
         with self.actor_network_params.to_module(actor):
             obs, _ = actor._observations(obs_td)
-            cond = actor.model.encode(obs)
-            z = actor.chain().mean_path(actor.model.u_fn(cond), noise)
+            net = actor.model if model is None else model
+            z = actor.chain().mean_path(net.u_fn(net.encode(obs)), noise)
         clamped = z.clamp(-actor.clip, actor.clip)
         return z + (clamped - z).detach() if straight_through else clamped
 
@@ -293,9 +295,7 @@ class MeanFlowQLoss(LossModule):
         info = {"q_policy": q.detach().mean(), "q_loss": q_loss.detach().mean()}
         if self.reference_network is not None:
             with torch.no_grad():
-                ref = self.reference_network
-                obs, _ = actor._observations(flat)
-                z_ref = actor.chain().mean_path(ref.u_fn(ref.encode(obs)), noise).clamp(-actor.clip, actor.clip)
+                z_ref = self._chunks(flat, noise, model=self.reference_network)
             dist = (chunk - z_ref).square().flatten(1).mean(-1)
             loss = loss + self.bc_weight * dist
             info["bc_mse"] = dist.detach().mean()
