@@ -48,6 +48,19 @@ VARIANTS: dict[str, list[str]] = {
     "wide_512x4": ["--policy.hidden_dim=512", "--policy.num_blocks=4"],
     "finite_difference": ["--policy.target_method=finite_difference"],
 }
+# Ablations around the two-frame recipe (obs2_mix_0.25): one field changed each. ``--batch_size`` after
+# the study's own ``--batch-size`` overrides it (the last value given to lerobot-train wins).
+_RECIPE = VARIANTS["obs2_mix_0.25"]
+VARIANTS.update({
+    "rec_no_ema": [*_RECIPE, "--policy.use_ema=false"],
+    "rec_ema_0.999": [*_RECIPE, "--policy.ema_decay=0.999"],
+    "rec_flow_ratio_0.25": [*_RECIPE, "--policy.flow_ratio=0.25"],
+    "rec_adaptive_p_0": [*_RECIPE, "--policy.adaptive_loss_p=0.0"],
+    "rec_finite_difference": [*_RECIPE, "--policy.target_method=finite_difference"],
+    "rec_batch_256": [*_RECIPE, "--batch_size=256"],
+    "rec_dropout_0.1": [*_RECIPE, "--policy.dropout=0.1"],
+    "rec_no_dispersive": [*_RECIPE, "--policy.dispersive_variant=none"],
+})
 
 
 def _tag(name: str, steps: int, train_seed: int) -> str:
