@@ -86,8 +86,8 @@ class DMPOConfig(PreTrainedConfig):
     """
 
     # Inputs / structure
-    n_obs_steps: int = 1
-    horizon: int = 8
+    n_obs_steps: int = 2  # two frames: which strategy a multi-strategy demo is in (see README, BC study)
+    horizon: int = 9  # the current step's 8 actions after the one history frame
     n_action_steps: int = 4
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -123,7 +123,7 @@ class DMPOConfig(PreTrainedConfig):
     time_sampler: str = MeanFlowLossConfig.time_sampler
     logit_normal_mean: float = MeanFlowLossConfig.logit_normal_mean
     logit_normal_std: float = MeanFlowLossConfig.logit_normal_std
-    uniform_time_fraction: float = MeanFlowLossConfig.uniform_time_fraction
+    uniform_time_fraction: float = 0.25  # covers the one-step jump from t = 1 (README, BC study)
     flow_ratio: float = MeanFlowLossConfig.flow_ratio
     one_step_fraction: float = MeanFlowLossConfig.one_step_fraction
     target_method: str = MeanFlowLossConfig.target_method

@@ -109,8 +109,11 @@ class DMPOModel(nn.Module):
         (DDPM draws its per-step noise from ``generator``); the first ``frozen_steps`` steps run
         ``frozen`` (a DPPO-fine-tuned policy's pre-trained network)."""
         cond = self.encode(obs)
+        shape = (cond.shape[0], self.config.horizon, self.action_dim)
         if noise is None:
-            noise = torch.randn(cond.shape[0], self.config.horizon, self.action_dim, device=cond.device, dtype=cond.dtype)
+            noise = torch.randn(*shape, device=cond.device, dtype=cond.dtype)
+        elif tuple(noise.shape) != shape:
+            raise ValueError(f"`noise` must have shape (B, horizon, action_dim) = {shape}, got {tuple(noise.shape)}")
         head = frozen.u_fn(frozen.encode(obs)) if frozen_steps else None
         return self.chain(num_steps).sample(self.u_fn(cond), noise, generator=generator, head_u_fn=head,
                                             head_steps=frozen_steps)
@@ -332,18 +335,34 @@ class DMPOPolicy(PreTrainedPolicy):
         if self.ema_model is not None:
             self.ema_model.load_state_dict(self.model.state_dict())
 
-    def prepare_observation(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        """Pick the policy's inputs, add a time axis where missing, and reject non-finite values."""
-        obs = {}
+    def prepare_observation(self, batch: dict[str, Tensor], *, pad_history: bool = True) -> dict[str, Tensor]:
+        """Pick the policy's inputs as ``(B, n_obs_steps, ...)`` and reject non-finite values.
+
+        An input without the history axis is one frame: with ``n_obs_steps = 1`` the axis is added;
+        with ``n_obs_steps > 1`` and ``pad_history`` the frame is repeated ``n_obs_steps`` times,
+        which is what :meth:`select_action`'s queue holds at the first step of an episode (acting on
+        one observation); training (``pad_history=False``) refuses it, since the dataset gives the
+        history. A history axis of another length is refused.
+        """
+        obs, n = {}, self.config.n_obs_steps
         for key in self.model.input_keys:
             if key not in batch:
                 raise KeyError(f"dmpo expects input `{key}` but the batch has keys {sorted(batch)}")
             x = batch[key]
             base_ndim = 4 if key in self.config.image_features else 2
             if x.ndim == base_ndim:
-                x = x.unsqueeze(1)
+                if n > 1 and not pad_history:
+                    raise ValueError(
+                        f"`{key}` has shape {tuple(x.shape)}, no observation-history axis, but n_obs_steps={n}: "
+                        f"give (B, {n}, ...) (a LeRobotDataset does with the policy's observation_delta_indices)"
+                    )
+                x = x.unsqueeze(1).expand(-1, n, *x.shape[1:])
             elif x.ndim != base_ndim + 1:
                 raise ValueError(f"`{key}` must have {base_ndim} or {base_ndim + 1} dims, got shape {tuple(x.shape)}")
+            elif x.shape[1] != n:
+                raise ValueError(
+                    f"`{key}` has {x.shape[1]} observation frames (shape {tuple(x.shape)}) but n_obs_steps={n}"
+                )
             _check_finite(key, x)
             obs[key] = x
         return obs
@@ -393,7 +412,7 @@ class DMPOPolicy(PreTrainedPolicy):
                 f"got {tuple(actions.shape)}"
             )
         _check_finite(ACTION, actions)
-        obs = self.prepare_observation(batch)
+        obs = self.prepare_observation(batch, pad_history=False)
         loss, info = self.model.compute_loss({**obs, ACTION: actions})
         logs = {k: float(v) for k, v in info.items()}
         if reduction == "none":

@@ -27,7 +27,7 @@ def _model(dispersive="none"):
     cfg = DMPOConfig(
         input_features={"observation.state": PolicyFeature(FeatureType.STATE, (1,))},
         output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))},
-        horizon=1, n_action_steps=1, hidden_dim=128, num_blocks=2, time_embed_dim=32, state_embed_dim=16,
+        n_obs_steps=1, horizon=1, n_action_steps=1, hidden_dim=128, num_blocks=2, time_embed_dim=32, state_embed_dim=16,
         dispersive_variant=dispersive, use_ema=False, device="cpu",
     )
     return DMPOModel(cfg)

@@ -68,7 +68,7 @@ def test_nan_in_batch_names_the_key(key):
 def test_missing_input_and_wrong_action_shape_are_named():
     policy = DMPOPolicy(_cfg())
     batch = _batch(policy.config)
-    with pytest.raises(ValueError, match=r"action.*horizon=8"):
+    with pytest.raises(ValueError, match=rf"action.*horizon={policy.config.horizon}"):
         policy({**batch, "action": batch["action"][:, :3]})
     with pytest.raises(KeyError, match="observation.state"):
         policy({"action": batch["action"]})
@@ -121,7 +121,8 @@ def test_select_action_receding_horizon_and_chunk_shapes():
     policy.reset()
     acts = [policy.select_action(obs, noise=torch.zeros(3, 8, 2)) for _ in range(4)]
     assert len(policy._queues["action"]) == 0
-    torch.testing.assert_close(torch.stack(acts, 1), chunk[:, :4])
+    start = policy.config.n_obs_steps - 1  # the chunk's first row is the newest history frame's action
+    torch.testing.assert_close(torch.stack(acts, 1), chunk[:, start : start + 4])
 
 
 def test_ema_update_moves_towards_weights_and_sync():
@@ -158,7 +159,7 @@ def test_save_load_round_trip_is_exact(tmp_path):
     for k in sd1:
         assert torch.equal(sd1[k], sd2[k]), k
     obs = {"observation.state": torch.rand(2, 6), "observation.images.top": torch.rand(2, 3, 32, 32)}
-    noise = torch.randn(2, 8, 2, generator=torch.Generator().manual_seed(0))
+    noise = torch.randn(2, policy.config.horizon, 2, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(
         policy.eval().predict_action_chunk(obs, noise=noise), loaded.eval().predict_action_chunk(obs, noise=noise),
         rtol=0, atol=0,

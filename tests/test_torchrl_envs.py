@@ -177,8 +177,8 @@ def test_fetch_reach_pixels_policy_gets_images():
         input_features={"observation.state": PolicyFeature(FeatureType.STATE, (13,)),
                         "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, 32, 32))},
         output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
-        hidden_dim=32, num_blocks=1, vit_width=32, vit_heads=2, image_embed_dim=16, horizon=4, n_action_steps=2,
-        device="cpu",
+        hidden_dim=32, num_blocks=1, vit_width=32, vit_heads=2, image_embed_dim=16, n_obs_steps=1, horizon=4,
+        n_action_steps=2, device="cpu",
     )
     one = {"min": -torch.ones(13), "max": torch.ones(13)}
     pre, post = make_dmpo_pre_post_processors(cfg, {"observation.state": one,

@@ -27,7 +27,7 @@ def tiny_dmpo_policy(
     with min/max normalisation stats given directly (``config_kwargs`` go to :class:`DMPOConfig`)."""
     if seed is not None:
         torch.manual_seed(seed)
-    kwargs = {"hidden_dim": 64, "num_blocks": 1, "horizon": 4, "n_action_steps": 2, "device": "cpu",
+    kwargs = {"hidden_dim": 64, "num_blocks": 1, "n_obs_steps": 1, "horizon": 4, "n_action_steps": 2, "device": "cpu",
               "state_embed_dim": 32, "time_embed_dim": 16, **config_kwargs}
     cfg = DMPOConfig(
         input_features={"observation.state": PolicyFeature(FeatureType.STATE, (state_dim,))},

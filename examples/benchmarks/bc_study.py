@@ -23,33 +23,39 @@ from pathlib import Path
 
 from lerobot_dmpo import reporting
 
-# name -> lerobot-train --policy.* overrides (the defaults of DMPOConfig otherwise)
+# name -> lerobot-train --policy.* overrides. Every variant spells out the fields the package defaults
+# changed after this study (n_obs_steps / horizon / uniform_time_fraction), so a name means the same
+# training whatever the defaults are; "default" alone follows them.
+_ONE_FRAME_SHAPE = ["--policy.n_obs_steps=1", "--policy.horizon=8"]
+_ONE_FRAME = [*_ONE_FRAME_SHAPE, "--policy.uniform_time_fraction=0"]  # the defaults before the study
+_TWO_FRAMES = ["--policy.n_obs_steps=2", "--policy.horizon=9"]
 VARIANTS: dict[str, list[str]] = {
     "default": [],
-    "logit_normal": ["--policy.time_sampler=logit_normal"],
-    "uniform": ["--policy.time_sampler=uniform"],
-    "uniform_interval": ["--policy.time_sampler=uniform_interval"],
-    "mix_0.5": ["--policy.time_sampler=logit_normal", "--policy.uniform_time_fraction=0.5"],
-    "mix_0.25": ["--policy.time_sampler=logit_normal", "--policy.uniform_time_fraction=0.25"],
-    "logit_normal_one_step_0.25": ["--policy.time_sampler=logit_normal", "--policy.one_step_fraction=0.25"],
-    "flow_ratio_0.25": ["--policy.flow_ratio=0.25"],
-    "adaptive_p_0": ["--policy.adaptive_loss_p=0.0"],
-    "no_dispersive": ["--policy.dispersive_variant=none"],
-    "no_ema": ["--policy.use_ema=false"],
-    "horizon_16": ["--policy.horizon=16", "--policy.n_action_steps=8"],
-    "n_action_steps_2": ["--policy.n_action_steps=2"],
-    "n_action_steps_8": ["--policy.n_action_steps=8"],
-    "n_obs_steps_2": ["--policy.n_obs_steps=2", "--policy.horizon=9"],
-    "obs2_mix_0.25": ["--policy.n_obs_steps=2", "--policy.horizon=9", "--policy.uniform_time_fraction=0.25"],
-    "obs2_mix_0.5": ["--policy.n_obs_steps=2", "--policy.horizon=9", "--policy.uniform_time_fraction=0.5"],
-    "obs2_act8": ["--policy.n_obs_steps=2", "--policy.horizon=9", "--policy.n_action_steps=8"],
-    "obs3": ["--policy.n_obs_steps=3", "--policy.horizon=10"],
-    "lr_1e-3": ["--policy.optimizer_lr=1e-3"],
-    "wide_512x4": ["--policy.hidden_dim=512", "--policy.num_blocks=4"],
-    "finite_difference": ["--policy.target_method=finite_difference"],
+    "logit_normal": [*_ONE_FRAME, "--policy.time_sampler=logit_normal"],
+    "uniform": [*_ONE_FRAME, "--policy.time_sampler=uniform"],
+    "uniform_interval": [*_ONE_FRAME, "--policy.time_sampler=uniform_interval"],
+    "mix_0.5": [*_ONE_FRAME_SHAPE, "--policy.time_sampler=logit_normal", "--policy.uniform_time_fraction=0.5"],
+    "mix_0.25": [*_ONE_FRAME_SHAPE, "--policy.time_sampler=logit_normal", "--policy.uniform_time_fraction=0.25"],
+    "logit_normal_one_step_0.25": [*_ONE_FRAME, "--policy.time_sampler=logit_normal",
+                                   "--policy.one_step_fraction=0.25"],
+    "flow_ratio_0.25": [*_ONE_FRAME, "--policy.flow_ratio=0.25"],
+    "adaptive_p_0": [*_ONE_FRAME, "--policy.adaptive_loss_p=0.0"],
+    "no_dispersive": [*_ONE_FRAME, "--policy.dispersive_variant=none"],
+    "no_ema": [*_ONE_FRAME, "--policy.use_ema=false"],
+    "horizon_16": [*_ONE_FRAME, "--policy.horizon=16", "--policy.n_action_steps=8"],
+    "n_action_steps_2": [*_ONE_FRAME, "--policy.n_action_steps=2"],
+    "n_action_steps_8": [*_ONE_FRAME, "--policy.n_action_steps=8"],
+    "n_obs_steps_2": [*_TWO_FRAMES, "--policy.uniform_time_fraction=0"],
+    "obs2_mix_0.25": [*_TWO_FRAMES, "--policy.uniform_time_fraction=0.25"],
+    "obs2_mix_0.5": [*_TWO_FRAMES, "--policy.uniform_time_fraction=0.5"],
+    "obs2_act8": [*_TWO_FRAMES, "--policy.uniform_time_fraction=0", "--policy.n_action_steps=8"],
+    "obs3": ["--policy.n_obs_steps=3", "--policy.horizon=10", "--policy.uniform_time_fraction=0"],
+    "lr_1e-3": [*_ONE_FRAME, "--policy.optimizer_lr=1e-3"],
+    "wide_512x4": [*_ONE_FRAME, "--policy.hidden_dim=512", "--policy.num_blocks=4"],
+    "finite_difference": [*_ONE_FRAME, "--policy.target_method=finite_difference"],
 }
-# Ablations around the two-frame recipe (obs2_mix_0.25): one field changed each. ``--batch_size`` after
-# the study's own ``--batch-size`` overrides it (the last value given to lerobot-train wins).
+# Ablations around the two-frame recipe (obs2_mix_0.25, the package default): one field changed each.
+# ``--batch_size`` after the study's own ``--batch-size`` overrides it (the last value lerobot-train gets wins).
 _RECIPE = VARIANTS["obs2_mix_0.25"]
 VARIANTS.update({
     "rec_no_ema": [*_RECIPE, "--policy.use_ema=false"],

@@ -66,7 +66,10 @@ def train_and_score(overrides: dict, steps: int, seed: int, batch: int = 256) ->
     cfg = DMPOConfig(
         input_features={"observation.state": PolicyFeature(FeatureType.STATE, (2,))},
         output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))},
-        horizon=HORIZON, n_action_steps=4, device="cpu", use_ema=False, **overrides,
+        horizon=HORIZON, n_action_steps=4, device="cpu", use_ema=False,
+        # one observation frame and no uniform admixture unless a variant sets it: the rows of the
+        # results file were measured with these (the package defaults before the BC study changed them)
+        **{"n_obs_steps": 1, "uniform_time_fraction": 0.0, **overrides},
     )
     torch.manual_seed(seed)
     model = DMPOModel(cfg)

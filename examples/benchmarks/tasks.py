@@ -10,8 +10,9 @@ for every method:
 3. ``dmpo_4step``  the checkpoint of (1) evaluated with ``--policy.num_inference_steps=4``
                    (no extra training).
 4. ``diffusion``   LeRobot's built-in ``diffusion`` policy with a smaller UNet
-                   (``down_dims=[64,128,256]``), the same horizon / n_action_steps / n_obs_steps as
-                   ``dmpo``, trained with the usual 100-step DDPM noising and evaluated with DDIM-10.
+                   (``down_dims=[64,128,256]``) and Diffusion Policy's low-dimensional chunking
+                   (2 observation frames, horizon 16, 8 executed actions), trained with the usual
+                   100-step DDPM noising and evaluated with DDIM-10.
 
 Pipeline (every stage is a real CLI of this package or of LeRobot, run as a subprocess):
 ``dmpo-record`` (scripted experts, only successful episodes) -> ``lerobot-train`` -> ``lerobot-eval``
@@ -60,6 +61,9 @@ from lerobot_dmpo import reporting
 HERE = Path(__file__).resolve().parent
 DEFAULT_TASKS = ("PickCube-v1", "FetchPickAndPlace-v4")
 DIFFUSION_DOWN_DIMS = (64, 128, 256)
+# Diffusion Policy's chunking for low-dimensional tasks (2 observation frames, 16 predicted actions, 8
+# executed); LeRobot's UNet also needs the horizon to be a multiple of 2 ** len(down_dims).
+DIFFUSION_SHAPE = {"n_obs_steps": 2, "horizon": 16, "n_action_steps": 8}
 DIFFUSION_EVAL_STEPS = 10  # DDIM steps at evaluation
 DMPO_FEW_STEPS = 4
 REUSED: list[str] = []  # stages found finished in --out
@@ -104,7 +108,7 @@ def train_flags(run: str) -> list[str]:
     if run == "dmpo_nodisp":
         return ["--policy.type=dmpo", "--policy.dispersive_variant=none"]
     if run == "diffusion":
-        s = dmpo_shape()
+        s = DIFFUSION_SHAPE
         norm = {"VISUAL": "MEAN_STD", "STATE": "MIN_MAX", "ENV": "MIN_MAX", "ACTION": "MIN_MAX"}
         return [
             "--policy.type=diffusion",

@@ -1,0 +1,216 @@
+#!/usr/bin/env python
+"""A diffusion baseline trained to its plateau, beside DMPO, on one task and one set of demonstrations.
+
+LeRobot's built-in ``diffusion`` (DDPM training with 100 noising steps, epsilon prediction, the cosine
+``squaredcos_cap_v2`` schedule, a FiLM-conditioned 1-D UNet) with Diffusion Policy's chunking for
+low-dimensional tasks (2 observation frames, horizon 16, 8 executed actions; ``tasks.train_flags``)
+is trained once for ``--steps`` with a checkpoint every ``--save-every`` steps; every checkpoint is
+evaluated with DDIM-10 on held-out env seeds, the last one also with DDPM-100. So one run gives the
+learning curve (success and training loss vs steps: where it plateaus) and the point at DMPO's
+training wall-clock. The DMPO rows come from a ``bc_study.py`` run of the same task (same recording:
+``dmpo-record`` with the same seed), read from its ``results.json``.
+
+    .venv/bin/python examples/benchmarks/diffusion_baseline.py --task PickCube-v1 --steps 12000 --save-every 3000
+
+The state-only dataset reaches LeRobot's diffusion as in ``tasks.py`` (``observation.environment_state``
+= ``observation.state``). Latency: median ms of ``predict_action_chunk`` at batch 1, one thread, DMPO
+and diffusion loaded in this process and timed interleaved. Writes ``results.json``, ``results.md``
+and ``diffusion_curve_<task>.png`` under ``--out/<task>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+import tasks as task_bench  # noqa: E402  (the same diffusion flags and env-state dataset as tasks.py)
+
+from lerobot_dmpo import reporting  # noqa: E402
+
+
+def _train(args, data: Path, out: Path) -> tuple[Path, str]:
+    run = out / f"diffusion_lr{args.lr:g}_{args.steps}"
+    log = out / "logs" / f"train_{run.name}.log"
+    if not (run / "checkpoints" / "last" / "pretrained_model").exists():
+        if run.exists():
+            import shutil
+
+            shutil.rmtree(run)
+        cmd = ["lerobot-train", *task_bench.train_flags("diffusion"), f"--policy.optimizer_lr={args.lr}",
+               "--policy.device=cpu", "--policy.push_to_hub=false", f"--dataset.repo_id=local/{data.name}",
+               f"--dataset.root={data}", f"--output_dir={run}", f"--steps={args.steps}",
+               f"--batch_size={args.batch_size}", f"--save_freq={args.save_every}",
+               f"--log_freq={max(1, args.save_every // 10)}", "--num_workers=0", "--env_eval_freq=0",
+               "--trackio.enable=false", f"--seed={args.train_seed}"]
+        reporting.run_logged(cmd, log, threads=1)
+    return run, log.read_text(errors="replace")
+
+
+def _eval(args, ckpt: Path, out_dir: Path, data: Path, extra: list[str]) -> dict:
+    from lerobot_dmpo.envs import get_task
+
+    if not (out_dir / "eval_info.json").exists():
+        reporting.lerobot_eval(ckpt, suite=get_task(args.task).suite, task=args.task,
+                               n_episodes=args.eval_episodes, seed=reporting.held_out_seed(args.seed), out=out_dir,
+                               log=out_dir.parent / "logs" / f"eval_{out_dir.name}.log", threads=1,
+                               extra_args=["--env.state_as_env_state=true", *extra])
+    info = reporting.read_eval_info(out_dir)
+    info["seeds"] = reporting.check_held_out(data, out_dir)
+    return info
+
+
+def _latency(paths: dict[str, tuple[Path, list[str]]], obs: dict, repeats: int) -> dict[str, float]:
+    """Median ms per chunk of every checkpoint (batch 1, one thread), timed round-robin."""
+    import torch
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class
+
+    torch.set_num_threads(1)
+    policies = {}
+    for name, (path, overrides) in paths.items():
+        cfg = PreTrainedConfig.from_pretrained(path)
+        for k, v in overrides:
+            setattr(cfg, k, v)
+        pol = get_policy_class(cfg.type).from_pretrained(path, config=cfg).eval()
+        policies[name] = pol
+    times: dict[str, list[float]] = {n: [] for n in policies}
+    with torch.inference_mode():
+        for _ in range(repeats):
+            for name, pol in policies.items():
+                pol.reset()
+                batch = {k: v for k, v in obs.items() if k in pol.config.input_features}
+                t0 = time.perf_counter()
+                pol.predict_action_chunk(batch)
+                times[name].append(1e3 * (time.perf_counter() - t0))
+    params = {n: sum(p.numel() for p in pol.parameters()) for n, pol in policies.items()}
+    return {n: {"ms": statistics.median(t[2:]), "params": params[n]} for n, t in times.items()}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="PickCube-v1")
+    p.add_argument("--demos", type=int, default=100)
+    p.add_argument("--steps", type=int, default=12000)
+    p.add_argument("--save-every", type=int, default=3000)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-4, help="Adam lr (LeRobot's and Diffusion Policy's 1e-4)")
+    p.add_argument("--eval-episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0, help="recording seed (evaluation: seed + 1,000,000)")
+    p.add_argument("--train-seed", type=int, default=0)
+    p.add_argument("--ddpm-final", action=argparse.BooleanOptionalAction, default=True,
+                   help="also evaluate the last checkpoint with DDPM-100")
+    p.add_argument("--bc-study", default="outputs/benchmarks/bc_study",
+                   help="bc_study.py --out of the same task (its data/ and results.json: the DMPO rows)")
+    p.add_argument("--dmpo-variant", default="obs2_mix_0.25", help="bc_study variant shown beside diffusion")
+    p.add_argument("--out", default="outputs/benchmarks/diffusion_baseline")
+    p.add_argument("--latency-repeats", type=int, default=30)
+    args = p.parse_args()
+    if args.save_every < 1 or args.steps % args.save_every:
+        p.error("--steps must be a multiple of --save-every")
+
+    study = Path(args.bc_study).resolve() / args.task
+    out = Path(args.out).resolve() / args.task
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    data = study / "data"
+    if not data.exists():
+        reporting.run_logged(["dmpo-record", f"--task={args.task}", f"--root={data}", f"--n_episodes={args.demos}",
+                              f"--seed={args.seed}", "--only_success=true"], out / "logs" / "record.log", threads=1)
+    env_args = argparse.Namespace(out=out)
+    env_data = task_bench.ensure_env_state_dataset(args.task, data, env_args)
+
+    run, log = _train(args, env_data, out)
+    train_rows = reporting.parse_train_log(log)
+    curve = []
+    for step in range(args.save_every, args.steps + 1, args.save_every):
+        ckpt = run / "checkpoints" / f"{step:06d}" / "pretrained_model"
+        info = _eval(args, ckpt, out / f"eval_{run.name}_{step}_ddim10", data, [])
+        near = [r for r in train_rows if r.get("step", 0) <= step]
+        curve.append({"step": step, "ddim10": info, "loss": near[-1].get("loss") if near else None})
+        print(f"diffusion step {step:6d}  DDIM-10 {info['success_rate']:.0%}", flush=True)
+    final = run / "checkpoints" / "last" / "pretrained_model"
+    ddpm = None
+    if args.ddpm_final:
+        ddpm = _eval(args, final, out / f"eval_{run.name}_{args.steps}_ddpm100", data,
+                     ["--policy.noise_scheduler_type=DDPM", "--policy.num_inference_steps=100"])
+        print(f"diffusion step {args.steps:6d}  DDPM-100 {ddpm['success_rate']:.0%}", flush=True)
+
+    dmpo_rows = [r for r in json.loads((study / "results.json").read_text()) if r["variant"] == args.dmpo_variant]
+    train_cpu = reporting.cpu_seconds(log)
+
+    # latency side by side on one real observation (with its history) of the dataset
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset(f"local/{env_data.name}", root=env_data)
+    frame = ds[len(ds) // 2]
+    obs = {k: v[None].float() for k, v in frame.items() if k.startswith("observation.")}
+    lat_paths = {"diffusion DDIM-10": (final, []), "diffusion DDPM-100": (final, [("noise_scheduler_type", "DDPM"),
+                                                                                ("num_inference_steps", 100)])}
+    if dmpo_rows:  # bc_study's folder of the variant's largest budget, training seed 0
+        tag = f"{args.dmpo_variant}_{max(r['train_steps'] for r in dmpo_rows)}"
+        dckpt = study / tag / "checkpoints" / "last" / "pretrained_model"
+        lat_paths["DMPO 1 step"] = (dckpt, [("num_inference_steps", 1)])
+        lat_paths["DMPO 4 steps"] = (dckpt, [("num_inference_steps", 4)])
+    lat = _latency(lat_paths, obs, args.latency_repeats)
+
+    res = {"task": args.task, "args": vars(args), "curve": curve, "ddpm100_final": ddpm, "train_cpu_s": train_cpu,
+           "latency": lat, "dmpo": dmpo_rows, "train_flags": task_bench.train_flags("diffusion")}
+    (out / "results.json").write_text(json.dumps(res, indent=2, default=str))
+    write_report(out, args, res)
+
+
+def _cell(info: dict) -> str:
+    lo, hi = info["ci95"]
+    return f"{info['success_rate']:.0%} [{lo:.0%}, {hi:.0%}]"
+
+
+def write_report(out: Path, args, res: dict) -> None:
+    n = args.eval_episodes
+    seed0 = reporting.held_out_seed(args.seed)
+    lat = res["latency"]
+    lines = [f"# Diffusion baseline to its plateau on {args.task}", "",
+             f"{args.demos} demonstrations (recording env seeds {args.seed}-{args.seed + args.demos - 1}); every "
+             f"success rate over {n} `lerobot-eval` episodes on held-out env seeds {seed0}-{seed0 + n - 1}, 95% "
+             f"Wilson intervals; batch {args.batch_size}, one torch thread.", "",
+             f"LeRobot `diffusion`: `lerobot-train {' '.join(res['train_flags'])} --policy.optimizer_lr={args.lr:g}`"
+             f" (train CPU {res['train_cpu_s'] / 60:.1f} min for {args.steps} steps)." if res["train_cpu_s"] else "",
+             "", "| steps | training loss | DDIM-10 success |", "|---:|---:|---|"]
+    for c in res["curve"]:
+        loss = f"{c['loss']:.4f}" if c["loss"] is not None else "-"
+        lines.append(f"| {c['step']} | {loss} | {_cell(c['ddim10'])} |")
+    lines += ["", "| method | success | NFE | ms / chunk | parameters | training |", "|---|---|---:|---:|---:|---|"]
+    for r in sorted(res["dmpo"], key=lambda r: (r["train_steps"], r.get("train_seed", 0))):
+        cpu = f"{r['train_cpu_s'] / 60:.1f} CPU-min" if r.get("train_cpu_s") else "-"
+        for k, name in ((1, "DMPO 1 step"), (4, "DMPO 4 steps")):
+            m = lat.get(name, {})
+            lines.append(f"| {name} ({args.dmpo_variant}, seed {r.get('train_seed', 0)}) | {_cell(r[f'{k}-step'])} | "
+                         f"{k} | {m.get('ms', float('nan')):.2f} | {m.get('params', 0) / 1e6:.2f}M | "
+                         f"{r['train_steps']} steps, {cpu} |")
+    cpu = f"{res['train_cpu_s'] / 60:.1f} CPU-min" if res["train_cpu_s"] else "-"
+    last = res["curve"][-1]
+    for name, info, nfe in (("diffusion DDIM-10", last["ddim10"], 10), ("diffusion DDPM-100", res["ddpm100_final"], 100)):
+        if info is None:
+            continue
+        m = lat[name]
+        lines.append(f"| {name} | {_cell(info)} | {nfe} | {m['ms']:.2f} | {m['params'] / 1e6:.2f}M | "
+                     f"{args.steps} steps, {cpu} |")
+    (out / "results.md").write_text("\n".join(lines) + "\n")
+    series = {"diffusion DDIM-10": ([c["step"] for c in res["curve"]],
+                                    [c["ddim10"]["success_rate"] for c in res["curve"]])}
+    if res["dmpo"]:
+        pts = sorted((r["train_steps"], r["1-step"]["success_rate"]) for r in res["dmpo"])
+        series[f"DMPO 1 step ({args.dmpo_variant})"] = ([x for x, _ in pts], [y for _, y in pts])
+    reporting.plot_curves(out / f"diffusion_curve_{args.task}.png", series,
+                          xlabel="lerobot-train steps", ylabel=f"success ({n} held-out episodes)",
+                          title=f"{args.task}: LeRobot diffusion learning curve")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
