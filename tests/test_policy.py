@@ -251,3 +251,22 @@ def test_checkpoint_with_missing_or_misshaped_weights_raises(tmp_path):
     save_file(tensors, weights)
     with pytest.raises(ValueError, match="(?s)do not fit its dmpo config.*size mismatch"):
         DMPOPolicy.from_pretrained(tmp_path)
+
+
+def test_one_frame_for_a_history_policy_is_the_start_of_an_episode_when_acting_and_refused_in_training():
+    torch.manual_seed(0)
+    policy = DMPOPolicy(_cfg(n_obs_steps=2, horizon=9)).eval()
+    frame = torch.rand(3, 6, generator=torch.Generator().manual_seed(1))
+    noise = torch.randn(3, 9, 2, generator=torch.Generator().manual_seed(2))
+    one = policy.predict_action_chunk({"observation.state": frame}, noise=noise)
+    repeated = policy.predict_action_chunk({"observation.state": frame[:, None].repeat(1, 2, 1)}, noise=noise)
+    torch.testing.assert_close(one, repeated, rtol=0, atol=0)
+    other = policy.predict_action_chunk({"observation.state": torch.stack([frame.flip(0), frame], 1)}, noise=noise)
+    assert (other - one).abs().max() > 1e-4  # the older frame is read, not dropped
+    with pytest.raises(ValueError, match=r"observation.state.*3 observation frames.*n_obs_steps=2"):
+        policy.predict_action_chunk({"observation.state": frame[:, None].repeat(1, 3, 1)})
+    with pytest.raises(ValueError, match=r"noise.*\(3, 9, 2\)"):
+        policy.predict_action_chunk({"observation.state": frame}, noise=noise[:, :8])
+    policy.train()
+    with pytest.raises(ValueError, match=r"observation.state.*no observation-history axis.*n_obs_steps=2"):
+        policy({"observation.state": frame, "action": torch.zeros(3, 9, 2)})

@@ -215,3 +215,39 @@ def test_maniskill_pick_cube_state():
 def test_gym_env_without_dict_space_is_rejected():
     with pytest.raises(TypeError, match="agent_pos"):
         LeRobotGymEnv(gym.make("Pendulum-v1"))
+
+
+def test_chunk_cut_short_in_one_env_of_a_batch_keeps_its_history_and_raw_frames():
+    """One env of two ends inside a chunk: the batched env fills its unstepped rows from the base
+    env's own raw frames (not the normalised history the policy sees; before, the step failed)."""
+    from torchrl_ext.envs import task_env_factory
+
+    actor = _actor(horizon=4, n_action_steps=3, n_obs_steps=2)
+    factories = [task_env_factory("toy_reach", max_episode_steps=2), task_env_factory("toy_reach", max_episode_steps=50)]
+    calls = {"n": 0}
+
+    def env_fn():  # alternating time limits; a probe call by SerialEnv still leaves one of each
+        calls["n"] += 1
+        return factories[(calls["n"] - 1) % 2]()
+
+    env = make_dmpo_env(env_fn, actor, num_envs=2)
+    env.set_seed(0)
+    c = torch.tensor([0.5, -0.5])
+
+    def policy(td):
+        return td.set("action", c.expand(*td.batch_size, 3, 2).clone())
+
+    ro = env.rollout(1, policy, break_when_any_done=False)
+    obs, nxt = ro["observation.state"][:, 0], ro["next", "observation.state"][:, 0]  # (2 envs, 2 frames, 4)
+    done = ro["next", "done"][:, 0, 0]
+    assert done.tolist().count(True) == 1  # exactly the env with the 2-step limit
+    a, b = int(done.nonzero()), int((~done).nonzero())
+    step = 0.1 * c  # toy_reach moves by 0.1 * action; identity normalisation in tiny_dmpo_policy
+    start_a, start_b = obs[a, -1, :2], obs[b, -1, :2]
+    # env a executed 2 of the 3 actions: its final frame is the state after step 2 (its older frame
+    # repeats it, since CatFrames also sees the unstepped third sub-step: README, known limitations)
+    torch.testing.assert_close(nxt[a, -1, :2], (start_a + 2 * step).clamp(-1, 1))
+    # env b executed all 3
+    torch.testing.assert_close(nxt[b, :, :2], torch.stack([start_b + 2 * step, start_b + 3 * step]).clamp(-1, 1))
+    torch.testing.assert_close(nxt[:, :, 2:], obs[:, :, 2:])  # the goals do not move
+    env.close()

@@ -5,6 +5,8 @@ Pipeline built by :func:`make_dmpo_env` (outermost last)::
     LeRobotGymEnv(task env)            raw LeRobot keys: observation.state (float32, env units),
        or ParallelEnv/SerialEnv of it   observation.images.<cam> (float [0, 1], C x H x W),
                                         observation.environment_state; "is_success"; time limit
+    -> RawObservationCache              gives the base env back its own raw observations on the way
+                                        in (a batch whose chunk ends early in some envs)
     -> LeRobotProcessorTransform       the checkpoint's *preprocessor* normalises the observations;
                                         on the way in, the normalised action is clamped to the
                                         policy's range and the *postprocessor* unnormalises it
@@ -194,6 +196,42 @@ def _flat_call(fn, tensors: dict[str, torch.Tensor], batch: torch.Size, feature_
     flat = {k: v.reshape(-1, *v.shape[v.ndim - feature_ndims[k]:]) for k, v in tensors.items()}
     out = fn(flat)
     return {k: out[k].reshape((*batch, *out[k].shape[1:])) for k in tensors}
+
+
+class RawObservationCache(Transform):
+    """Innermost transform: hands the base env its own last observations on the way in.
+
+    When ``MultiAction`` steps only the envs that are not done yet (a chunk cut short in one env of a
+    batch), a batched env fills the rows it did not step with the observations of the tensordict it
+    was given. Those are the *transformed* ones (normalised, with the ``n_obs_steps`` history axis):
+    a history has another shape than a raw frame (the step fails), and a normalised frame would be
+    normalised a second time on the way out. This transform keeps the raw observations the base
+    env returned last and puts them back, under the same keys, into the (shallow-copied) tensordict
+    that goes down to the base env. Nothing is added to the data the collector sees.
+    """
+
+    def __init__(self, observation_keys: Sequence[str]):
+        super().__init__(in_keys=list(observation_keys), out_keys=list(observation_keys))
+        self._raw: dict[str, torch.Tensor] = {}
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        for key in self.in_keys:
+            value = next_tensordict.get(key, None)
+            if value is not None:
+                self._raw[key] = value.clone()
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        for key, value in self._raw.items():
+            if key in tensordict.keys() and value.shape[: tensordict.batch_dims] == tensordict.batch_size:
+                tensordict.set(key, value)
+        return tensordict
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        return observation_spec
 
 
 class LeRobotProcessorTransform(Transform):
@@ -416,6 +454,7 @@ def make_dmpo_env(
         _check_base_env(base, actor)
     obs_keys = list(actor.observation_keys)
     transforms: list[Transform] = [
+        RawObservationCache(obs_keys),
         LeRobotProcessorTransform(actor.preprocessor, actor.postprocessor, obs_keys, clip=cfg.clip_sample_range)
     ]
     if reward == "sparse":

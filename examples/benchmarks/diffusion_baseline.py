@@ -141,7 +141,9 @@ def main() -> None:
                      ["--policy.noise_scheduler_type=DDPM", "--policy.num_inference_steps=100"])
         print(f"diffusion step {args.steps:6d}  DDPM-100 {ddpm['success_rate']:.0%}", flush=True)
 
-    dmpo_rows = [r for r in json.loads((study / "results.json").read_text()) if r["variant"] == args.dmpo_variant]
+    study_results = study / "results.json"
+    dmpo_rows = [r for r in json.loads(study_results.read_text()) if r["variant"] == args.dmpo_variant] \
+        if study_results.exists() else []
     train_cpu = reporting.cpu_seconds(log)
 
     # latency side by side on one real observation (with its history) of the dataset
