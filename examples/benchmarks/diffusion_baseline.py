@@ -85,7 +85,9 @@ def _latency(paths: dict[str, tuple[Path, list[str]]], obs: dict, repeats: int) 
         for _ in range(repeats):
             for name, pol in policies.items():
                 pol.reset()
-                batch = {k: v for k, v in obs.items() if k in pol.config.input_features}
+                n = pol.config.n_obs_steps  # one frame repeated: the start of an episode, for both policies
+                batch = {k: v[:, None].expand(-1, n, *v.shape[1:]) for k, v in obs.items()
+                         if k in pol.config.input_features}
                 t0 = time.perf_counter()
                 pol.predict_action_chunk(batch)
                 times[name].append(1e3 * (time.perf_counter() - t0))
