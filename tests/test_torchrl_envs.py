@@ -251,3 +251,14 @@ def test_chunk_cut_short_in_one_env_of_a_batch_keeps_its_history_and_raw_frames(
     torch.testing.assert_close(nxt[b, :, :2], torch.stack([start_b + 2 * step, start_b + 3 * step]).clamp(-1, 1))
     torch.testing.assert_close(nxt[:, :, 2:], obs[:, :, 2:])  # the goals do not move
     env.close()
+
+    # every env ends inside the chunk: TorchRL skips the last sub-step itself and copies the frames it
+    # was given; the history keeps its shape over resets (a collector's stack of steps needs it)
+    both = make_dmpo_env(factories[0], actor, num_envs=2)
+    both.set_seed(0)
+    ro = both.rollout(3, policy, break_when_any_done=False)
+    assert ro["observation.state"].shape == (2, 3, 2, 4) and ro["next", "observation.state"].shape == (2, 3, 2, 4)
+    assert ro["next", "done"].all()
+    torch.testing.assert_close(ro["next", "observation.state"][:, 0, -1, :2],
+                               (ro["observation.state"][:, 0, -1, :2] + 2 * step).clamp(-1, 1))
+    both.close()

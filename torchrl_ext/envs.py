@@ -207,7 +207,9 @@ class RawObservationCache(Transform):
     a history has another shape than a raw frame (the step fails), and a normalised frame would be
     normalised a second time on the way out. This transform keeps the raw observations the base
     env returned last and puts them back, under the same keys, into the (shallow-copied) tensordict
-    that goes down to the base env. Nothing is added to the data the collector sees.
+    that goes down to the base env, only when some but not all envs are stepped (with none stepped,
+    ``TransformedEnv`` copies the input frames into ``"next"`` as they are, so they must stay the
+    transformed ones). Nothing is added to the data the collector sees.
     """
 
     def __init__(self, observation_keys: Sequence[str]):
@@ -225,6 +227,11 @@ class RawObservationCache(Transform):
         return self._call(tensordict_reset)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # only for a partial step: with every env stepped the base env ignores the input frames, and
+        # with none stepped TransformedEnv copies them (transformed, as they are) into "next" itself
+        step = tensordict.get("_step", None)
+        if step is None or bool(step.all()) or not bool(step.any()):
+            return tensordict
         for key, value in self._raw.items():
             if key in tensordict.keys() and value.shape[: tensordict.batch_dims] == tensordict.batch_size:
                 tensordict.set(key, value)
