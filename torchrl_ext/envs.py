@@ -237,9 +237,6 @@ class RawObservationCache(Transform):
                 tensordict.set(key, value)
         return tensordict
 
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        return observation_spec
-
 
 class LeRobotProcessorTransform(Transform):
     """Apply a checkpoint's LeRobot processors inside a TorchRL env.

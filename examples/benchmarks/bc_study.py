@@ -99,7 +99,9 @@ def _train_seconds(text: str) -> float | None:
     return int(h or 0) * 3600 + int(m) * 60 + int(s)
 
 
-def evaluate(args, data: Path, ckpt: str, out_dir: Path, steps: int) -> dict:
+def evaluate(args, data: Path, ckpt: str, out_dir: Path, extra_args: list[str]) -> dict:
+    """``lerobot-eval`` of ``ckpt`` on the held-out seeds (reused when ``out_dir`` has its result), with the
+    recording/evaluation seed disjointness checked from both files."""
     from lerobot_dmpo.envs import get_task
 
     if (out_dir / "eval_info.json").exists():
@@ -108,7 +110,7 @@ def evaluate(args, data: Path, ckpt: str, out_dir: Path, steps: int) -> dict:
         info = reporting.lerobot_eval(ckpt, suite=get_task(args.task).suite, task=args.task,
                                       n_episodes=args.eval_episodes, seed=reporting.held_out_seed(args.seed),
                                       out=out_dir, log=out_dir.parent / "logs" / f"eval_{out_dir.name}.log",
-                                      threads=1, extra_args=[f"--policy.num_inference_steps={steps}"])
+                                      threads=1, extra_args=extra_args)
     info["seeds"] = reporting.check_held_out(data, out_dir)
     return info
 
@@ -118,7 +120,8 @@ def run_variant(args, name: str, data: Path, out: Path, steps: int, train_seed: 
     res = {"variant": name, "train_steps": steps, "train_seed": train_seed, "overrides": VARIANTS[name],
            "train_wall_s": tr["train_wall_s"], "train_cpu_s": tr["train_cpu_s"]}
     for k in (1, 4):
-        res[f"{k}-step"] = evaluate(args, data, tr["checkpoint"], out / f"eval_{_tag(name, steps, train_seed)}_k{k}", k)
+        res[f"{k}-step"] = evaluate(args, data, tr["checkpoint"], out / f"eval_{_tag(name, steps, train_seed)}_k{k}",
+                                    [f"--policy.num_inference_steps={k}"])
     last = tr["train_rows"][-1] if tr["train_rows"] else {}
     res["final_meanflow_loss"] = last.get("meanflow_loss")
     print(f"{name:28s} steps {steps:5d} seed {train_seed}  1-step {res['1-step']['success_rate']:.0%}  "

@@ -30,6 +30,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
+import bc_study  # noqa: E402  (the same held-out evaluation as the BC study)
 import tasks as task_bench  # noqa: E402  (the same diffusion flags and env-state dataset as tasks.py)
 
 from lerobot_dmpo import reporting  # noqa: E402
@@ -54,16 +55,7 @@ def _train(args, data: Path, out: Path) -> tuple[Path, str]:
 
 
 def _eval(args, ckpt: Path, out_dir: Path, data: Path, extra: list[str]) -> dict:
-    from lerobot_dmpo.envs import get_task
-
-    if not (out_dir / "eval_info.json").exists():
-        reporting.lerobot_eval(ckpt, suite=get_task(args.task).suite, task=args.task,
-                               n_episodes=args.eval_episodes, seed=reporting.held_out_seed(args.seed), out=out_dir,
-                               log=out_dir.parent / "logs" / f"eval_{out_dir.name}.log", threads=1,
-                               extra_args=["--env.state_as_env_state=true", *extra])
-    info = reporting.read_eval_info(out_dir)
-    info["seeds"] = reporting.check_held_out(data, out_dir)
-    return info
+    return bc_study.evaluate(args, data, ckpt, out_dir, ["--env.state_as_env_state=true", *extra])
 
 
 def _latency(paths: dict[str, tuple[Path, list[str]]], obs: dict, repeats: int) -> dict[str, float]:
