@@ -12,6 +12,7 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from .envs.tasks import held_out_seed  # noqa: F401  (re-exported for the demo and the benchmarks)
@@ -238,21 +239,31 @@ def run_logged(cmd: list[str], log: str | os.PathLike, *, threads: int, echo: bo
     return seconds
 
 
-def lerobot_train(data: str | os.PathLike, out: str | os.PathLike, *, steps: int, batch_size: int, seed: int,
-                  log: str | os.PathLike, threads: int, extra_args: list[str] = (), echo: bool = False,
-                  log_freq: int | None = None, save_freq: int | None = None) -> tuple[float, Path]:
-    """Run ``lerobot-train --policy.type=dmpo`` (CPU, no env evaluation, a checkpoint every ``save_freq``
-    steps, by default only at the end) on a
-    local LeRobotDataset; ``extra_args`` e.g. ``--policy.generator=diffusion``. Returns the wall time
-    in seconds and the ``pretrained_model/`` folder."""
+def lerobot_train_command(data: str | os.PathLike, out: str | os.PathLike, *, steps: int, batch_size: int,
+                          seed: int, policy: Sequence[str] = ("--policy.type=dmpo",), extra_args: Sequence[str] = (),
+                          log_freq: int | None = None, save_freq: int | None = None) -> list[str]:
+    """The ``lerobot-train`` command line of one CPU run on a local LeRobotDataset (no env evaluation, a
+    checkpoint every ``save_freq`` steps, by default only at the end). ``policy``: the policy flags
+    (``--policy.type=...`` and its options); ``extra_args`` e.g. ``--policy.generator=diffusion``."""
     data = Path(data)
-    seconds = run_logged([
-        "lerobot-train", "--policy.type=dmpo", "--policy.device=cpu", "--policy.push_to_hub=false",
+    return [
+        "lerobot-train", *policy, "--policy.device=cpu", "--policy.push_to_hub=false",
         f"--dataset.repo_id=local/{data.name}", f"--dataset.root={data}", f"--output_dir={out}",
         f"--steps={steps}", f"--batch_size={batch_size}", f"--save_freq={save_freq or steps}",
         f"--log_freq={log_freq or max(1, steps // 20)}", "--num_workers=0", "--env_eval_freq=0",
         "--trackio.enable=false", f"--seed={seed}", *extra_args,
-    ], log, threads=threads, echo=echo)
+    ]
+
+
+def lerobot_train(data: str | os.PathLike, out: str | os.PathLike, *, steps: int, batch_size: int, seed: int,
+                  log: str | os.PathLike, threads: int, extra_args: Sequence[str] = (), echo: bool = False,
+                  log_freq: int | None = None, save_freq: int | None = None,
+                  policy: Sequence[str] = ("--policy.type=dmpo",)) -> tuple[float, Path]:
+    """Run :func:`lerobot_train_command` (``lerobot-train --policy.type=dmpo`` unless ``policy`` says
+    otherwise). Returns the wall time in seconds and the ``pretrained_model/`` folder of the last checkpoint."""
+    cmd = lerobot_train_command(data, out, steps=steps, batch_size=batch_size, seed=seed, policy=policy,
+                                extra_args=extra_args, log_freq=log_freq, save_freq=save_freq)
+    seconds = run_logged(cmd, log, threads=threads, echo=echo)
     return seconds, Path(out) / "checkpoints" / "last" / "pretrained_model"
 
 

@@ -44,13 +44,10 @@ def _train(args, data: Path, out: Path) -> tuple[Path, str]:
             import shutil
 
             shutil.rmtree(run)
-        cmd = ["lerobot-train", *task_bench.train_flags("diffusion"), f"--policy.optimizer_lr={args.lr}",
-               "--policy.device=cpu", "--policy.push_to_hub=false", f"--dataset.repo_id=local/{data.name}",
-               f"--dataset.root={data}", f"--output_dir={run}", f"--steps={args.steps}",
-               f"--batch_size={args.batch_size}", f"--save_freq={args.save_every}",
-               f"--log_freq={max(1, args.save_every // 10)}", "--num_workers=0", "--env_eval_freq=0",
-               "--trackio.enable=false", f"--seed={args.train_seed}"]
-        reporting.run_logged(cmd, log, threads=1)
+        reporting.lerobot_train(data, run, steps=args.steps, batch_size=args.batch_size, seed=args.train_seed,
+                                log=log, threads=1, policy=task_bench.train_flags("diffusion"),
+                                extra_args=[f"--policy.optimizer_lr={args.lr}"], save_freq=args.save_every,
+                                log_freq=max(1, args.save_every // 10))
     return run, log.read_text(errors="replace")
 
 

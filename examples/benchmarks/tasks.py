@@ -249,10 +249,8 @@ def train(task: str, run: str, data_root: Path, args) -> dict:
         shutil.rmtree(out_dir)  # a crashed run: lerobot-train refuses an existing output_dir
     say(f"{task}/{run}: lerobot-train {args.steps} steps x batch {args.batch_size}")
     log = args.out / "logs" / budget_tag(args) / f"train_{task}_{run}.log"
-    cmd = ["lerobot-train", *train_flags(run), "--policy.device=cpu", "--policy.push_to_hub=false",
-           f"--dataset.repo_id=local/{data_root.name}", f"--dataset.root={data_root}", f"--output_dir={out_dir}",
-           f"--steps={args.steps}", f"--batch_size={args.batch_size}", f"--save_freq={args.steps}",
-           f"--log_freq={max(1, args.steps // 20)}", "--num_workers=0", "--trackio.enable=false", f"--seed={args.seed}"]
+    cmd = reporting.lerobot_train_command(data_root, out_dir, steps=args.steps, batch_size=args.batch_size,
+                                          seed=args.seed, policy=train_flags(run))
     wall = reporting.run_logged(cmd, log, threads=args.threads, verbose=False)
     rows = parse_train_log(log.read_text(errors="replace"))
     result = {"task": task, "run": run, "checkpoint": str(ckpt), "train_wall_s": wall, "steps": args.steps,
