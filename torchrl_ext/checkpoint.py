@@ -160,3 +160,19 @@ def load_training_state(state_file: Path) -> dict[str, Any]:
             f"cannot read {state_file} ({e}); the checkpoint is damaged: point its checkpoints/last at an "
             "earlier checkpoints/<iteration> folder, or start a new run in another --output_dir"
         ) from e
+
+
+def open_run_dir(output_dir: str | os.PathLike, *, resume: bool, what: str) -> tuple[Path, dict[str, Any] | None]:
+    """The ``checkpoints/last`` folder of a training run in ``output_dir`` and, with ``resume``, its
+    training state. Refuses to resume a run that does not exist and to start a new one over an existing
+    run (``what`` names the kind of run in that error, e.g. ``"fine-tuning"``)."""
+    out_dir = Path(output_dir)
+    last = out_dir / "checkpoints" / "last"
+    if resume:
+        if not last.exists():
+            raise FileNotFoundError(f"--resume=true but {last} does not exist; nothing to resume in {out_dir}")
+        return last, load_training_state(last / "training_state.pt")
+    if last.exists():
+        raise FileExistsError(f"{out_dir} already holds a {what} run; pass --resume=true to continue it or choose "
+                              "another --output_dir")
+    return last, None

@@ -502,20 +502,13 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
 
     from lerobot_dmpo.envs.tasks import held_out_seed
 
-    from .checkpoint import load_training_state, save_training_checkpoint
+    from .checkpoint import open_run_dir, save_training_checkpoint
     from .envs import executed_env_steps
     from .ppo import PPOUpdateConfig, check_finite, episode_stats, evaluate, ppo_update
 
     torch.set_num_threads(cfg.torch_threads)
     out_dir = Path(cfg.output_dir)
-    last = out_dir / "checkpoints" / "last"
-    state = None
-    if cfg.resume:
-        if not last.exists():
-            raise FileNotFoundError(f"--resume=true but {last} does not exist; nothing to resume in {out_dir}")
-        state = load_training_state(last / "training_state.pt")
-        checkpoint = None if cfg.algo == "gaussian" else str(last / "pretrained_model")
-    else:
+    if not cfg.resume:
         if cfg.algo == "gaussian" and cfg.checkpoint:
             raise ValueError("--algo=gaussian trains TorchRL's Gaussian policy from scratch; drop --checkpoint")
         if not cfg.checkpoint and cfg.algo != "gaussian":
@@ -524,11 +517,10 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
             from lerobot_dmpo.envs.tasks import list_tasks
 
             raise ValueError(f"--task is required: one of {list_tasks()} or 'toy_reach' (no simulator)")
-        if last.exists():
-            raise FileExistsError(
-                f"{out_dir} already holds a fine-tuning run; pass --resume=true to continue it or choose "
-                "another --output_dir"
-            )
+    last, state = open_run_dir(out_dir, resume=cfg.resume, what="fine-tuning")
+    if state is not None:
+        checkpoint = None if cfg.algo == "gaussian" else str(last / "pretrained_model")
+    else:
         checkpoint = cfg.checkpoint
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)

@@ -403,28 +403,20 @@ def run(cfg: QLearnConfig) -> dict[str, Any]:
     from lerobot_dmpo.envs.tasks import held_out_seed
 
     from .actors import DMPOActor
-    from .checkpoint import load_training_state
+    from .checkpoint import open_run_dir
     from .envs import executed_env_steps, make_dmpo_env
     from .objectives import BestOfKActor, MeanFlowQLoss, import_critics, make_dmpo_qvalue
 
     torch.set_num_threads(cfg.torch_threads)
     out_dir = Path(cfg.output_dir)
-    last = out_dir / "checkpoints" / "last"
-    state = None
-    if cfg.resume:
-        if not last.exists():
-            raise FileNotFoundError(f"--resume=true but {last} does not exist; nothing to resume in {out_dir}")
-        state = load_training_state(last / "training_state.pt")
-    else:
+    if not cfg.resume:
         if not cfg.checkpoint:
             raise ValueError("--checkpoint is required (a dmpo pretrained_model/ folder or Hub id)")
         if not cfg.dataset_root:
             raise ValueError("--dataset_root is required (a LeRobotDataset recorded with dmpo-record --reward=sparse)")
         if not cfg.task:
             raise ValueError("--task is required (the env of the online phase and of the evaluation)")
-        if last.exists():
-            raise FileExistsError(f"{out_dir} already holds a dmpo-qlearn run; pass --resume=true to continue it "
-                                  "or choose another --output_dir")
+    last, state = open_run_dir(out_dir, resume=cfg.resume, what="dmpo-qlearn")
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
 
