@@ -686,7 +686,9 @@ def _cli_value(args: list[str], name: str) -> str | None:
     return value
 
 
-def main(argv: list[str] | None = None) -> None:
+def parse_cli(config_cls, argv: list[str] | None, saved_name: str):
+    """Parse ``config_cls`` from ``argv`` (default ``sys.argv``) with draccus. With ``--resume=true`` the
+    options the run saved (``<output_dir>/<saved_name>``) are the defaults and the command line overrides them."""
     import draccus
 
     import lerobot_dmpo  # noqa: F401  (registers the dmpo policy type)
@@ -694,11 +696,14 @@ def main(argv: list[str] | None = None) -> None:
     args = list(sys.argv[1:] if argv is None else argv)
     config_path = None
     if _cli_value(args, "resume") in ("true", "True", "1"):
-        # Resuming: the run's saved options are the defaults, the command line overrides them.
-        saved = Path(_cli_value(args, "output_dir") or FinetuneConfig.output_dir) / "finetune_config.json"
+        saved = Path(_cli_value(args, "output_dir") or config_cls.output_dir) / saved_name
         if saved.is_file():
             config_path = str(saved)
-    cfg = draccus.parse(FinetuneConfig, config_path=config_path, args=args)
+    return draccus.parse(config_cls, config_path=config_path, args=args)
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = parse_cli(FinetuneConfig, argv, "finetune_config.json")
     summary = run(cfg)
     print(json.dumps(summary, indent=2))
 

@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -596,19 +595,9 @@ def run(cfg: QLearnConfig) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    import draccus
+    from .finetune import parse_cli
 
-    import lerobot_dmpo  # noqa: F401  (registers the dmpo policy type)
-
-    from .finetune import _cli_value
-
-    args = list(sys.argv[1:] if argv is None else argv)
-    config_path = None
-    if _cli_value(args, "resume") in ("true", "True", "1"):
-        saved = Path(_cli_value(args, "output_dir") or QLearnConfig.output_dir) / "qlearn_config.json"
-        if saved.is_file():
-            config_path = str(saved)
-    cfg = draccus.parse(QLearnConfig, config_path=config_path, args=args)
+    cfg = parse_cli(QLearnConfig, argv, "qlearn_config.json")
     print(json.dumps(run(cfg), indent=2))
 
 
