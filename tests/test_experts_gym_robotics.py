@@ -213,3 +213,33 @@ def test_pixels_mode():
     np.testing.assert_array_equal(a["pixels"]["front"], b["pixels"]["front"])
     env.close()
     assert TASKS[PICK].make_env().render() is None  # no render_mode: nothing rendered
+
+
+def test_rendering_leaves_the_physics_unchanged():
+    """Fetch's render callback runs mj_forward; rendered on the live data it shifted the next mocap step
+    (mm-level drift within an episode), so a camera or a video changed the dynamics. Same seed and actions:
+    a state env, a pixel env and a state env rendered every step follow the same trajectory to the bit."""
+    spec = TASKS[PICK]
+    plain = spec.make_env()
+    pixels = spec.make_env(obs_type="pixels_agent_pos", image_size=32, render_mode="rgb_array")
+    video = spec.make_env(render_mode="rgb_array", render_size=32)
+    try:
+        pixels.reset(seed=5)
+    except RuntimeError as e:  # no GL backend on this machine
+        pytest.skip(f"MuJoCo offscreen rendering unavailable: {e}")
+    actions = np.random.default_rng(0).uniform(-1, 1, (40, 4)).astype(np.float32)
+    trajectories, frames = [], []
+    for env, render in ((plain, False), (pixels, False), (video, True)):
+        obs, _ = env.reset(seed=5)
+        states = [obs["agent_pos"]]
+        for a in actions:
+            obs, *_ = env.step(a)
+            states.append(obs["agent_pos"])
+            if render:
+                frames.append(env.render())
+        trajectories.append(np.stack(states))
+        env.close()
+    assert np.abs(trajectories[0][-1] - trajectories[0][0]).max() > 0.01  # the random actions moved the arm
+    np.testing.assert_array_equal(trajectories[0], trajectories[1])
+    np.testing.assert_array_equal(trajectories[0], trajectories[2])
+    assert np.abs(frames[0].astype(int) - frames[-1].astype(int)).max() > 0  # the video shows the motion

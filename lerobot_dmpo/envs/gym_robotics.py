@@ -78,6 +78,8 @@ _FETCH_TASKS = {
     "FetchReach-v4": (10, "Move the gripper to the red goal point."),
 }
 _SPECS_DEFAULT_STEPS = {"FetchPickAndPlace-v4": 50, "FetchReach-v4": 50}
+# MjData fields that fix what a frame shows (the rest is derived by mj_forward)
+_RENDER_STATE = ("qpos", "qvel", "act", "mocap_pos", "mocap_quat")
 
 
 def _check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
@@ -156,6 +158,10 @@ class FetchEnv(gym.Env):
             obs_spaces["pixels"] = spaces.Dict({CAMERA_NAME: spaces.Box(0, 255, (s, s, 3), dtype=np.uint8)})
         self.observation_space = spaces.Dict(obs_spaces)
         self._viewers: dict[int, Any] = {}  # one offscreen viewer (GL context) per image size
+        import mujoco  # noqa: PLC0415
+
+        self._mujoco = mujoco
+        self._render_data = mujoco.MjData(model)  # what the viewers draw: a copy of the state (see _render)
         self._free_at_exit: Any = None
         self._goal_obs: dict[str, np.ndarray] | None = None
         self._elapsed = 0
@@ -210,7 +216,20 @@ class FetchEnv(gym.Env):
         if viewer is None:
             viewer = self._viewers[size] = self._make_viewer(size)
         viewer.make_context_current()
-        self._env._render_callback()  # moves the goal marker site to the current goal
+        # Render a copy of the simulation state, never the live one: Fetch's render callback (which moves the
+        # goal marker) runs mj_forward, and that refreshes the body positions the next step's mocap control
+        # reads, so rendering the live data would change the physics (by millimetres within an episode) and
+        # an env with a camera, or one recording video, would not behave like the state-only env.
+        live, scratch = self._env.data, self._render_data
+        for name in _RENDER_STATE:
+            getattr(scratch, name)[:] = getattr(live, name)
+        scratch.time = live.time
+        self._mujoco.mj_forward(self._env.model, scratch)  # the marker offset below reads site positions
+        self._env.data = scratch
+        try:
+            self._env._render_callback()  # moves the goal marker site to the current goal
+        finally:
+            self._env.data = live
         return np.ascontiguousarray(viewer.render("rgb_array"))
 
     def _make_viewer(self, size: int):
@@ -218,7 +237,7 @@ class FetchEnv(gym.Env):
         try:
             from gymnasium.envs.mujoco.mujoco_rendering import OffScreenViewer  # noqa: PLC0415
 
-            viewer = OffScreenViewer(self._env.model, self._env.data, size, size)
+            viewer = OffScreenViewer(self._env.model, self._render_data, size, size)
         except Exception as e:  # noqa: BLE001  (backend failures come as many exception types)
             raise RuntimeError(
                 f"could not create a MuJoCo offscreen context (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): "
