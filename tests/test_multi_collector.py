@@ -150,7 +150,7 @@ def test_multi_sync_run_checkpoints_counts_env_steps_and_resumes_like_the_uninte
 
     assert [r["iteration"] for r in twice] == [r["iteration"] for r in once] == [0, 1, 2, 3, 3]
     for a, b in zip(once, twice, strict=True):
-        timing = ("wall_s", "fps")
+        timing = ("wall_s", "fps", "collect_s", "update_s")
         assert {k: v for k, v in a.items() if k not in timing} == {k: v for k, v in b.items() if k not in timing}
     wa, wb = (load_file(tmp_path / n / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
               for n in ("once", "twice"))

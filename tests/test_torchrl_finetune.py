@@ -7,6 +7,7 @@ checkpoint; the integration test runs the real CLIs (``lerobot-train`` -> ``dmpo
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -59,6 +60,10 @@ def test_ppo_raises_return(trained):
                 "train_return", "train_success", "bc_coeff", "epochs"):
         assert key in train_rows[-1], key
     assert not train_rows[0]["actor_trained"] and train_rows[1]["actor_trained"]  # critic warm-up
+    for prev, r in itertools.pairwise(train_rows):  # an iteration's time = collection + update
+        assert r["collect_s"] > 0 and r["update_s"] > 0
+        steps = r["env_steps"] - prev["env_steps"]
+        assert steps / r["fps"] == pytest.approx(r["collect_s"] + r["update_s"], rel=1e-6)
     assert (out / "curve.png").is_file() and (out / "summary.json").is_file()
 
 
@@ -164,7 +169,7 @@ def test_resumed_run_repeats_the_uninterrupted_one(tmp_path):
     once, twice = rows("once"), rows("twice")
     assert [r["iteration"] for r in once] == [r["iteration"] for r in twice] == [0, 1, 2, 3, 4, 4]
     for a, b in zip(once, twice, strict=True):
-        timing = ("wall_s", "fps")
+        timing = ("wall_s", "fps", "collect_s", "update_s")
         assert {k: v for k, v in a.items() if k not in timing} == {k: v for k, v in b.items() if k not in timing}
     assert "approx_kl" in once[3] and once[3]["actor_trained"]  # the compared rows include PPO updates
     wa, wb = (load_file(tmp_path / n / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")

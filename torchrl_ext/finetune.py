@@ -609,6 +609,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
         t_iter = time.perf_counter()
         try:
             for data in collector:
+                t_collected = time.perf_counter()
                 iteration += 1
                 check_finite(data, finite_keys, iteration=iteration)
                 steps = executed_env_steps(data)
@@ -635,6 +636,8 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
                     row["bc_coeff"] = float(loss.bc_coeff)
                 now = time.perf_counter()
                 row["fps"] = steps / max(now - t_iter, 1e-9)
+                # where an iteration's time goes: the collector (env steps + acting), then GAE + the PPO epochs
+                row["collect_s"], row["update_s"] = t_collected - t_iter, now - t_collected
                 if cfg.eval_every and iteration % cfg.eval_every == 0:
                     row.update(evaluate(actor, eval_env, cfg.eval_episodes, eval_seed))
                 t_iter = time.perf_counter()

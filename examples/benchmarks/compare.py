@@ -181,6 +181,21 @@ def _train_fps(runs: list[dict]) -> float | None:
     return statistics.mean(vals) if vals else None
 
 
+def _split_ms(runs: list[dict]) -> tuple[float, float] | None:
+    """Milliseconds per env step spent in collection (env steps + acting) and in the update (GAE + PPO
+    epochs), summed over the iterations that trained the actor (``dmpo-finetune``'s ``collect_s`` /
+    ``update_s``); ``None`` for runs that predate those keys."""
+    steps = collect = update = 0.0
+    for r in runs:
+        prev = 0
+        for row in r["rows"]:
+            if "collect_s" in row and row.get("actor_trained"):
+                steps += row["env_steps"] - prev
+                collect, update = collect + row["collect_s"], update + row["update_s"]
+            prev = row.get("env_steps", prev)
+    return (1000 * collect / steps, 1000 * update / steps) if steps else None
+
+
 def _score(row: dict) -> float | None:
     return row.get("eval_sampled_success", row.get("eval_success"))
 
@@ -229,6 +244,12 @@ def write(out: Path, args, bc: dict, ft: dict) -> None:
                       f"mean over iterations and seeds, same machine, same run of this script): DMPO "
                       f"{1000 / rate['DMPO']:.2f} ms, DPPO (10 DDIM steps) {1000 / rate['DPPO']:.2f} ms: DMPO is "
                       f"**{rate['DMPO'] / rate['DPPO']:.1f}x** faster per env step."]
+            split = {k: _split_ms(ft[k]) for k in ("DMPO", "DPPO")}
+            if None not in split.values():
+                (dc, du), (pc, pu) = split["DMPO"], split["DPPO"]
+                lines += [f"Of that, collection (simulation + acting) DMPO {dc:.2f} ms vs DPPO {pc:.2f} ms "
+                          f"({pc / dc:.1f}x), update (GAE + PPO epochs) DMPO {du:.2f} ms vs DPPO {pu:.2f} ms "
+                          f"({pu / du:.1f}x) per env step."]
     (out / "results.md").write_text("\n".join(lines) + "\n")
     (out / "results.json").write_text(json.dumps({"bc": bc, "ft": ft}, indent=1, default=str))
     print("\n".join(lines))
@@ -286,7 +307,8 @@ def main() -> None:
                    help="dmpo-finetune options shared by every algorithm")
     p.add_argument("--dppo-args", default="--dppo_min_std=0.1", help="extra dmpo-finetune options for DPPO/D2PPO")
     p.add_argument("--out", default="outputs/benchmarks/compare")
-    p.add_argument("--report-only", action="store_true")
+    p.add_argument("--report-only", action="store_true",
+                   help="rewrite the tables and plot from the finished runs on disk (pass the options of those runs)")
     args = p.parse_args()
     out = Path(args.out).resolve() / args.task
     (out / "logs").mkdir(parents=True, exist_ok=True)
