@@ -12,7 +12,7 @@ export WANDB_MODE ?= disabled
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-finetune bench-one-step bench-bc bench-compare bench-faults bench-long bench-scale bench-qlearn clean
+.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-finetune bench-one-step bench-bc bench-compare bench-dispersive bench-faults bench-long bench-scale bench-qlearn clean
 
 install: $(STAMP)
 
@@ -81,6 +81,16 @@ BC_VARIANTS ?= logit_normal,mix_0.5,uniform
 bench-bc: $(STAMP)
 	$(VENV)/bin/python examples/benchmarks/bc_study.py --task PickCube-v1 --variants $(BC_VARIANTS) --train-seeds 0,1,2
 	$(VENV)/bin/python examples/benchmarks/bc_study.py --task FetchPickAndPlace-v4 --variants $(BC_VARIANTS) --train-seeds 0,1
+
+## The dispersive study: PickCube-v1 from its camera (64x64 + state), 20 and 100 demos, 3 training seeds,
+## the dispersive loss on each layer and off (pixel evaluation is slow on CPU: many CPU-hours).
+DISPERSIVE_VARIANTS ?= obs2_mix_0.25,rec_no_dispersive,rec_disp_early,rec_disp_mid,rec_disp_late
+DISPERSIVE_ARGS ?= --train-seeds 0,1,2 --eval-episodes 50
+bench-dispersive: $(STAMP)
+	for n in 20 100; do \
+	  $(VENV)/bin/python examples/benchmarks/bc_study.py --task PickCube-v1 --obs-type pixels_agent_pos --demos $$n \
+	    --variants $(DISPERSIVE_VARIANTS) $(DISPERSIVE_ARGS) || exit 1; \
+	done
 
 clean:
 	rm -rf $(VENV) outputs

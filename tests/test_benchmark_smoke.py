@@ -113,3 +113,23 @@ def test_bc_study_trains_evaluates_one_and_four_steps_on_held_out_seeds(tmp_path
     md = (tmp_path / "FetchReach-v4" / "results.md").read_text()
     assert "Pooled over training seeds" in md and "| logit_normal | 4 | 1 | 2 |" in md
     assert (tmp_path / "FetchReach-v4" / "one_vs_four_FetchReach-v4.png").is_file()
+
+
+@pytest.mark.slow  # the dispersive study's pixel path: record, train and evaluate from the camera
+def test_bc_study_pixels_records_trains_and_evaluates_from_the_camera(tmp_path):
+    script = SCRIPT.parent / "bc_study.py"
+    cmd = [sys.executable, str(script), "--task", "FetchReach-v4", "--obs-type", "pixels_agent_pos", "--image-size",
+           "32", "--demos", "2", "--steps", "2", "--batch-size", "4", "--eval-episodes", "1",
+           "--variants", "rec_disp_early", "--out", str(tmp_path)]
+    proc = subprocess.run(cmd, env=TEST_ENV, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    study = tmp_path / "FetchReach-v4_pixels32_2demos"
+    (row,) = json.loads((study / "results.json").read_text())
+    assert "--policy.dispersive_layer=early" in row["overrides"]
+    cfg = json.loads((study / "rec_disp_early_2" / "checkpoints" / "last" / "pretrained_model" / "config.json")
+                     .read_text())
+    assert cfg["input_features"]["observation.images.front"]["shape"] == [3, 32, 32]
+    assert cfg["dispersive_layer"] == "early"
+    for k in (1, 4):
+        assert row[f"{k}-step"]["seeds"]["eval_seeds"] == [1_000_000, 1_000_000]  # first and last
+    assert "pixels_agent_pos, 32x32 camera" in (study / "results.md").read_text()

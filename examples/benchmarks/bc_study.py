@@ -66,6 +66,13 @@ VARIANTS.update({
     "rec_batch_256": [*_RECIPE, "--batch_size=256"],
     "rec_dropout_0.1": [*_RECIPE, "--policy.dropout=0.1"],
     "rec_no_dispersive": [*_RECIPE, "--policy.dispersive_variant=none"],
+    # the dispersive study: where the features are taken (the recipe: the observation embedding) and the loss
+    "rec_disp_early": [*_RECIPE, "--policy.dispersive_layer=early"],
+    "rec_disp_mid": [*_RECIPE, "--policy.dispersive_layer=mid"],
+    "rec_disp_late": [*_RECIPE, "--policy.dispersive_layer=late"],
+    "rec_disp_cosine": [*_RECIPE, "--policy.dispersive_variant=infonce_cosine"],
+    "rec_disp_hinge": [*_RECIPE, "--policy.dispersive_variant=hinge"],
+    "rec_disp_covariance": [*_RECIPE, "--policy.dispersive_variant=covariance"],
 })
 
 
@@ -99,6 +106,27 @@ def _train_seconds(text: str) -> float | None:
     return int(h or 0) * 3600 + int(m) * 60 + int(s)
 
 
+def _env_args(args) -> list[str]:
+    """``lerobot-eval`` env options that build the env like the data was recorded (pixel studies)."""
+    if getattr(args, "obs_type", "state") == "state":
+        return []
+    return [f"--env.obs_type={args.obs_type}", f"--env.image_size={args.image_size}"]
+
+
+def _obs_label(args) -> str:
+    obs = getattr(args, "obs_type", "state")
+    return "" if obs == "state" else f" ({obs}, {args.image_size}x{args.image_size} camera)"
+
+
+def study_dir(args) -> Path:
+    """``--out/<task>`` for state observations, ``--out/<task>_pixels<size>_<demos>demos`` for pixels (the
+    dispersive study records several demonstration counts of one task)."""
+    name = args.task
+    if getattr(args, "obs_type", "state") != "state":
+        name += f"_pixels{args.image_size}_{args.demos}demos"
+    return Path(args.out).resolve() / name
+
+
 def evaluate(args, data: Path, ckpt: str, out_dir: Path, extra_args: list[str]) -> dict:
     """``lerobot-eval`` of ``ckpt`` on the held-out seeds (reused when ``out_dir`` has its result), with the
     recording/evaluation seed disjointness checked from both files."""
@@ -110,7 +138,7 @@ def evaluate(args, data: Path, ckpt: str, out_dir: Path, extra_args: list[str]) 
         info = reporting.lerobot_eval(ckpt, suite=get_task(args.task).suite, task=args.task,
                                       n_episodes=args.eval_episodes, seed=reporting.held_out_seed(args.seed),
                                       out=out_dir, log=out_dir.parent / "logs" / f"eval_{out_dir.name}.log",
-                                      threads=1, extra_args=extra_args)
+                                      threads=1, extra_args=[*_env_args(args), *extra_args])
     info["seeds"] = reporting.check_held_out(data, out_dir)
     return info
 
@@ -134,7 +162,8 @@ def write(out: Path, args, results: list[dict]) -> None:
     (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
     n = args.eval_episodes
     lines = [
-        f"# BC study on {args.task}: {args.demos} demonstrations (env seeds {args.seed}-{args.seed + args.demos - 1}), "
+        f"# BC study on {args.task}{_obs_label(args)}: {args.demos} demonstrations "
+        f"(env seeds {args.seed}-{args.seed + args.demos - 1}), "
         f"batch {args.batch_size}, `lerobot-eval` over {n} held-out episodes per cell "
         f"(env seeds {reporting.held_out_seed(args.seed)}-{reporting.held_out_seed(args.seed) + n - 1}), "
         "95% Wilson intervals. Train wall: elapsed time (other jobs may have shared the two cores); train CPU: "
@@ -215,6 +244,9 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=100)
     p.add_argument("--variants", default="default,logit_normal")
     p.add_argument("--parallel", type=int, default=2)
+    p.add_argument("--obs-type", default="state", choices=("state", "pixels_agent_pos"),
+                   help="observations recorded, trained on and evaluated (pixels: the task's camera + state)")
+    p.add_argument("--image-size", type=int, default=64, help="camera image side with --obs-type=pixels_agent_pos")
     p.add_argument("--seed", type=int, default=0, help="recording seed (evaluation: seed + 1,000,000)")
     p.add_argument("--train-seeds", default="0", help="comma-separated lerobot-train seeds")
     p.add_argument("--out", default="outputs/benchmarks/bc_study")
@@ -230,7 +262,7 @@ def main() -> None:
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
         raise SystemExit(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
-    out = Path(args.out).resolve() / args.task
+    out = study_dir(args)
     if args.report_only:
         write(out, args, json.loads((out / "results.json").read_text()))
         return
@@ -238,7 +270,8 @@ def main() -> None:
     data = out / "data"
     if not data.exists():
         reporting.run_logged(["dmpo-record", f"--task={args.task}", f"--root={data}", f"--n_episodes={args.demos}",
-                              f"--seed={args.seed}", "--only_success=true"],
+                              f"--seed={args.seed}", "--only_success=true", f"--obs_type={args.obs_type}",
+                              f"--image_size={args.image_size}"],
                              out / "logs" / "record.log", threads=1)
     jobs = [(n, int(s), int(seed)) for s in args.steps.split(",") for seed in args.train_seeds.split(",")
             for n in names]
