@@ -71,8 +71,9 @@ QLEARN_ARGS ?=
 bench-qlearn: $(STAMP)
 	$(VENV)/bin/python examples/benchmarks/qlearning.py --out outputs/benchmarks/qlearning $(QLEARN_ARGS)
 
-## DMPO beside flow matching, diffusion (DDIM/DDPM), D2PPO, DPPO, FPO and Gaussian PPO (hours on this CPU).
-COMPARE_ARGS ?= --ft-seeds 0,1
+## DMPO beside flow matching, diffusion (DDIM/DDPM), D2PPO, DPPO, FPO and Gaussian PPO (about 3 hours on this CPU; the
+## README ran the two fine-tuning seeds as two processes in parallel).
+COMPARE_ARGS ?= --ft-seeds 0,1 --ft-env-steps 60000 --ft-eval-every 6
 bench-compare: $(STAMP)
 	$(VENV)/bin/python examples/benchmarks/compare.py --task FetchPickAndPlace-v4 $(COMPARE_ARGS)
 	$(VENV)/bin/python examples/benchmarks/compare.py --task PickCube-v1 --ft-env-steps 0
