@@ -107,22 +107,22 @@ def _train_seconds(text: str) -> float | None:
 
 
 def _env_args(args) -> list[str]:
-    """``lerobot-eval`` env options that build the env like the data was recorded (pixel studies)."""
+    """``lerobot-eval`` env options that build the env like the data was recorded (pixel studies; the
+    arguments of ``diffusion_baseline.py``, which evaluates through :func:`evaluate`, have no ``obs_type``)."""
     if getattr(args, "obs_type", "state") == "state":
         return []
     return [f"--env.obs_type={args.obs_type}", f"--env.image_size={args.image_size}"]
 
 
 def _obs_label(args) -> str:
-    obs = getattr(args, "obs_type", "state")
-    return "" if obs == "state" else f" ({obs}, {args.image_size}x{args.image_size} camera)"
+    return "" if args.obs_type == "state" else f" ({args.obs_type}, {args.image_size}x{args.image_size} camera)"
 
 
 def study_dir(args) -> Path:
     """``--out/<task>`` for state observations, ``--out/<task>_pixels<size>_<demos>demos`` for pixels (the
     dispersive study records several demonstration counts of one task)."""
     name = args.task
-    if getattr(args, "obs_type", "state") != "state":
+    if args.obs_type != "state":
         name += f"_pixels{args.image_size}_{args.demos}demos"
     return Path(args.out).resolve() / name
 

@@ -158,10 +158,7 @@ class FetchEnv(gym.Env):
             obs_spaces["pixels"] = spaces.Dict({CAMERA_NAME: spaces.Box(0, 255, (s, s, 3), dtype=np.uint8)})
         self.observation_space = spaces.Dict(obs_spaces)
         self._viewers: dict[int, Any] = {}  # one offscreen viewer (GL context) per image size
-        import mujoco  # noqa: PLC0415
-
-        self._mujoco = mujoco
-        self._render_data = mujoco.MjData(model)  # what the viewers draw: a copy of the state (see _render)
+        self._render_data: Any = None  # what the viewers draw: a copy of the state, made at the first frame (_render)
         self._free_at_exit: Any = None
         self._goal_obs: dict[str, np.ndarray] | None = None
         self._elapsed = 0
@@ -212,6 +209,10 @@ class FetchEnv(gym.Env):
         return obs
 
     def _render(self, size: int) -> np.ndarray:
+        import mujoco  # noqa: PLC0415  (loaded with gymnasium_robotics already)
+
+        if self._render_data is None:
+            self._render_data = mujoco.MjData(self._env.model)
         viewer = self._viewers.get(size)
         if viewer is None:
             viewer = self._viewers[size] = self._make_viewer(size)
@@ -224,7 +225,7 @@ class FetchEnv(gym.Env):
         for name in _RENDER_STATE:
             getattr(scratch, name)[:] = getattr(live, name)
         scratch.time = live.time
-        self._mujoco.mj_forward(self._env.model, scratch)  # the marker offset below reads site positions
+        mujoco.mj_forward(self._env.model, scratch)  # the marker offset below reads site positions
         self._env.data = scratch
         try:
             self._env._render_callback()  # moves the goal marker site to the current goal
