@@ -139,6 +139,25 @@ def test_fpo_ratio_is_one_unchanged_and_above_one_after_lowering_the_cfm_loss(mo
     assert float(out2["cfm_loss"]) < float(td["fpo_cfm_loss"].mean())
 
 
+def test_fpo_summed_cfm_loss_scales_the_log_ratio_by_the_chunk_size():
+    torch.manual_seed(0)
+    actor = _flow_actor(num_draws=4)
+    critic = make_dmpo_critic(actor, hidden_sizes=(16,))
+    td = _with_advantage(actor(_obs(16)))
+    with torch.no_grad():  # move the flow so that the ratio differs from 1
+        for p in actor.model.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    lw = {red: FPOLoss(actor, critic, cfm_reduction=red)._log_weight(td, td["advantage"].shape)[0].detach()
+          for red in ("mean", "sum")}
+    d = td["fpo_chunk"][0].numel()  # horizon 4 x action_dim 2
+    assert d == 8 and float(lw["mean"].abs().min()) > 0
+    torch.testing.assert_close(lw["sum"], d * lw["mean"])
+    with pytest.raises(ValueError, match="cfm_reduction='max'"):
+        FPOLoss(actor, critic, cfm_reduction="max")
+    with pytest.raises(ValueError, match="--fpo_cfm_reduction='max'"):
+        FinetuneConfig(algo="fpo", fpo_cfm_reduction="max")
+
+
 def test_set_keys_renames_every_key_of_every_loss():
     torch.manual_seed(0)
     dppo = _diffusion_actor()

@@ -134,6 +134,7 @@ class FinetuneConfig:
     dppo_min_std: float = 0.1  # dppo: std of every denoising transition is max(its own std, this)
     fpo_num_draws: int = 8  # fpo: (tau, eps) draws per action for the CFM-loss ratio
     fpo_ratio_mode: str = "mean"  # fpo: mean | per_draw
+    fpo_cfm_reduction: str = "sum"  # fpo: sum | mean of the CFM loss over a chunk's elements (see FPOLoss)
     gaussian_norm_steps: int = 1024  # gaussian: random-action steps for the observation normalisation
 
     # PPO
@@ -185,6 +186,11 @@ class FinetuneConfig:
         if self.sim_backend == "physx_cuda" and self.algo == "gaussian":
             raise ValueError("--sim_backend=physx_cuda is for the checkpoint algorithms (dmpo, dppo, fpo), "
                              "not --algo=gaussian")
+        from .objectives.fpo import CFM_REDUCTIONS, RATIO_MODES
+
+        for name, choices in (("fpo_ratio_mode", RATIO_MODES), ("fpo_cfm_reduction", CFM_REDUCTIONS)):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"--{name}={getattr(self, name)!r} is unknown; choose one of {choices}")
         if self.collector not in COLLECTORS:
             raise ValueError(f"--collector={self.collector!r} is unknown; choose one of {COLLECTORS}")
         if self.collector_workers < 1:
@@ -476,7 +482,8 @@ def _build(cfg: FinetuneConfig, checkpoint: str | None, init_from_ema: bool, obs
     eval_env = make_dmpo_env(cfg.task, actor, num_envs=1, max_episode_steps=cfg.max_episode_steps,
                              device=cfg.device)
     if cfg.algo == "fpo":
-        loss = FPOLoss(actor, critic, ratio_mode=cfg.fpo_ratio_mode, **ppo_kwargs)
+        loss = FPOLoss(actor, critic, ratio_mode=cfg.fpo_ratio_mode, cfm_reduction=cfg.fpo_cfm_reduction,
+                       **ppo_kwargs)
     elif cfg.algo == "dppo":
         loss = DPPOLoss(actor, critic, entropy_coeff=cfg.entropy_coeff, **ppo_kwargs)
     else:

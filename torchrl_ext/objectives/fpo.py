@@ -10,6 +10,16 @@ action chunk ``x`` at ``N`` stored draws ``(tau_i, eps_i)`` (lower loss = the po
 * ``"mean"`` (FPO's estimator): ``log r = mean_i (L_old_i - L_new_i)``, one ratio per decision;
 * ``"per_draw"``: ``log r_i = L_old_i - L_new_i``, one clipped surrogate per draw, averaged.
 
+``cfm_reduction`` sets the scale of ``L`` over the ``D = horizon x action_dim`` elements of a chunk:
+
+* ``"sum"`` (default): the squared error summed over the chunk's elements, as in the flow-matching bound on
+  the chunk's log-likelihood (a sum over its elements), so ``log r`` grows with ``D`` as a log-likelihood
+  ratio does;
+* ``"mean"``: averaged over the elements (FPO's reference code, written for single low-dimensional actions).
+  For action chunks it shrinks ``log r`` by ``D`` (64 for a 16 x 4 chunk): the ratio then barely moves while
+  the flow does, so neither the clip nor the target-KL stop limits an update. On FetchPickAndPlace-v4 this
+  let FPO fall from 86% to 20% success (README, "DMPO beside the methods it is compared with").
+
 Everything else is TorchRL's :class:`~torchrl.objectives.ClipPPOLoss` (value estimator, reductions,
 masks, ``clip_fraction``, ``ESS``, ``explained_variance``). A flow policy has no tractable entropy, so
 ``entropy_bonus`` is off. Extra outputs: ``approx_kl`` (``mean((r - 1) - log r)``, for target-KL early
@@ -32,6 +42,7 @@ from ..actors import FPO_CHUNK_KEY, FPO_EPS_KEY, FPO_LOSS_KEY, FPO_TAU_KEY, FPOA
 __all__ = ["FPOLoss"]
 
 RATIO_MODES = ("mean", "per_draw")
+CFM_REDUCTIONS = ("sum", "mean")
 
 
 class FPOLoss(ClipPPOLoss):
@@ -39,6 +50,7 @@ class FPOLoss(ClipPPOLoss):
 
     Keyword Args:
         ratio_mode: ``"mean"`` or ``"per_draw"``.
+        cfm_reduction: ``"sum"`` or ``"mean"`` over a chunk's elements.
         **kwargs: ClipPPOLoss's (``clip_epsilon``, ``critic_coeff``, ``loss_critic_type``,
             ``normalize_advantage``, ``reduction``, ...); ``entropy_bonus`` must stay off.
     """
@@ -55,11 +67,14 @@ class FPOLoss(ClipPPOLoss):
 
     default_keys = _AcceptedKeys
 
-    def __init__(self, actor_network: FPOActor, critic_network=None, *, ratio_mode: str = "mean", **kwargs):
+    def __init__(self, actor_network: FPOActor, critic_network=None, *, ratio_mode: str = "mean", cfm_reduction: str = "sum",
+                 **kwargs):
         if not isinstance(actor_network, FPOActor):
             raise TypeError(f"FPOLoss needs a torchrl_ext.actors.FPOActor, got {type(actor_network).__name__}")
         if ratio_mode not in RATIO_MODES:
             raise ValueError(f"ratio_mode={ratio_mode!r} is unknown; choose one of {RATIO_MODES}")
+        if cfm_reduction not in CFM_REDUCTIONS:
+            raise ValueError(f"cfm_reduction={cfm_reduction!r} is unknown; choose one of {CFM_REDUCTIONS}")
         if kwargs.get("entropy_bonus") or kwargs.get("entropy_coeff"):
             raise ValueError("FPO has no tractable entropy: leave entropy_bonus / entropy_coeff unset")
         if kwargs.get("delay_actor"):
@@ -67,6 +82,7 @@ class FPOLoss(ClipPPOLoss):
         kwargs["entropy_bonus"] = False
         super().__init__(actor_network, critic_network, **kwargs)
         self.ratio_mode = ratio_mode
+        self.cfm_reduction = cfm_reduction
         self.set_keys(chunk=actor_network.chunk_key, tau=actor_network.tau_key, eps=actor_network.eps_key,
                       cfm_loss=actor_network.cfm_loss_key)
 
@@ -115,7 +131,9 @@ class FPOLoss(ClipPPOLoss):
             d = tau.shape[-1]
             new = actor.cfm_losses(obs, chunk.reshape(-1, *chunk.shape[len(batch):]), tau.reshape(-1, d),
                                    eps.reshape(-1, d, *eps.shape[len(batch) + 1:])).reshape(*batch, d)
-        diff = old - new
+        diff = old - new  # the actor's losses are means over the chunk's elements
+        if self.cfm_reduction == "sum":
+            diff = diff * chunk[(0,) * len(batch)].numel()
         log_weight = diff.mean(-1, keepdim=True) if self.ratio_mode == "mean" else diff.unsqueeze(-1)
         with torch.no_grad():
             lw = log_weight.detach()
