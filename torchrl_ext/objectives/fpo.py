@@ -16,9 +16,10 @@ action chunk ``x`` at ``N`` stored draws ``(tau_i, eps_i)`` (lower loss = the po
   the chunk's log-likelihood (a sum over its elements), so ``log r`` grows with ``D`` as a log-likelihood
   ratio does;
 * ``"mean"``: averaged over the elements (FPO's reference code, written for single low-dimensional actions).
-  For action chunks it shrinks ``log r`` by ``D`` (64 for a 16 x 4 chunk): the ratio then barely moves while
-  the flow does, so neither the clip nor the target-KL stop limits an update. On FetchPickAndPlace-v4 this
-  let FPO fall from 86% to 20% success (README, "DMPO beside the methods it is compared with").
+  For action chunks it shrinks ``log r`` by ``D`` (36 for the default 9 x 4 chunk of FetchPickAndPlace):
+  the ratio then barely moves while the flow does, so neither the clip nor the target-KL stop limits an
+  update. On FetchPickAndPlace-v4 this let FPO fall from 86% to 20% success; summed, the same run went to
+  88% (README, "DMPO beside the methods it is compared with").
 
 Everything else is TorchRL's :class:`~torchrl.objectives.ClipPPOLoss` (value estimator, reductions,
 masks, ``clip_fraction``, ``ESS``, ``explained_variance``). A flow policy has no tractable entropy, so
