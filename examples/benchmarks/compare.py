@@ -29,7 +29,6 @@ import argparse
 import json
 import shutil
 import statistics
-import time
 from pathlib import Path
 
 from lerobot_dmpo import reporting
@@ -68,28 +67,38 @@ def _sampler_args(cell_args: list[str], nfe: int) -> dict:
     return out
 
 
-def latency_and_size(ckpt: Path, overrides: dict) -> dict:
-    """Median ms per chunk (batch 1, one thread) of ``predict_action_chunk`` and the parameter count
-    (200 calls, fewer for long chains: at least 20 and about 2,000 network evaluations)."""
+def latency_and_size(cells: dict[str, tuple[Path, dict]], rounds: int = 40) -> dict[str, dict]:
+    """Median ms per chunk (batch 1, one thread) of ``predict_action_chunk`` and the parameter count of
+    every ``label -> (checkpoint, config overrides)``, timed side by side: ``latency.py``'s interleaved
+    rounds (every round calls every cell, in a rotated order), so load from other processes hits all
+    cells alike. About 2,000 network evaluations per cell, and at least 20 calls."""
+    import sys
+
     import torch
 
     from lerobot_dmpo.modeling_dmpo import DMPOPolicy
 
+    sys.path.insert(0, str(Path(__file__).parent))
+    from latency import Method, run_interleaved
+
     torch.set_num_threads(1)
-    policy = DMPOPolicy.from_pretrained(str(ckpt)).eval()
-    for k, v in overrides.items():
-        setattr(policy.config, k, v)
-    feats = policy.config.input_features
-    obs = {k: torch.zeros(1, *ft.shape) for k, ft in feats.items() if k in policy.model.input_keys}
-    times, reps = [], max(20, min(200, 2000 // policy.config.num_inference_steps))
-    with torch.no_grad():
-        for i in range(reps + 10):
-            t0 = time.perf_counter()
-            policy.predict_action_chunk(obs)
-            if i >= 10:
-                times.append(1000 * (time.perf_counter() - t0))
-    return {"ms_per_chunk": statistics.median(times),
-            "params": sum(p.numel() for p in policy.model.parameters())}
+    methods = []
+    for label, (ckpt, overrides) in cells.items():
+        policy = DMPOPolicy.from_pretrained(str(ckpt)).eval()
+        for k, v in overrides.items():
+            setattr(policy.config, k, v)
+        obs = {k: torch.zeros(1, *ft.shape) for k, ft in policy.config.input_features.items()
+               if k in policy.model.input_keys}
+        nfe = policy.config.num_inference_steps
+
+        def call(policy=policy, obs=obs):
+            with torch.no_grad():
+                policy.predict_action_chunk(obs)
+
+        methods.append(Method(label, call, sum(p.numel() for p in policy.model.parameters()), nfe,
+                              repeats=max(20, min(200, 2000 // nfe)), warmup=10))
+    run_interleaved(methods, rounds, desc="latency", progress=False)
+    return {m.name: {"ms_per_chunk": m.stats()["median_ms"], "params": m.params} for m in methods}
 
 
 def bc_stage(args, data: Path, out: Path) -> tuple[dict, dict]:
@@ -109,6 +118,8 @@ def bc_stage(args, data: Path, out: Path) -> tuple[dict, dict]:
                                                     extra_args=extra)
             meta.write_text(json.dumps({"seconds": seconds}))
         ckpts[name], train_s[name] = ckpt, json.loads(meta.read_text())["seconds"]
+    lats = latency_and_size({label: (ckpts[method], _sampler_args(eval_args, nfe))
+                             for label, method, eval_args, nfe in BC_CELLS})
     rows = {}
     for label, method, eval_args, nfe in BC_CELLS:
         tag = f"{method}_k{nfe}" + ("_ddpm" if "--policy.diffusion_sampler=ddpm" in eval_args else "")
@@ -120,7 +131,7 @@ def bc_stage(args, data: Path, out: Path) -> tuple[dict, dict]:
                                           seed=reporting.held_out_seed(0), out=ev_dir,
                                           log=out / "logs" / f"eval_{tag}.log", threads=1, extra_args=eval_args)
         seeds = reporting.check_held_out(data, ev_dir)
-        lat = latency_and_size(ckpts[method], _sampler_args(eval_args, nfe))
+        lat = lats[label]
         rows[label] = {"method": method, "nfe": nfe, "successes": info["successes"], "n": info["n_episodes"],
                        "success_rate": info["success_rate"], "ci95": info["ci95"], "seeds": seeds,
                        "train_s": train_s[method], **lat}
@@ -206,7 +217,7 @@ def write(out: Path, args, bc: dict, ft: dict) -> None:
              f"{args.bc_steps} steps x batch {args.batch_size}, seed 0, one CPU thread. BC success: `lerobot-eval`, "
              f"{args.eval_episodes} episodes on held-out env seeds {reporting.held_out_seed(0)}-"
              f"{reporting.held_out_seed(0) + args.eval_episodes - 1}; latency: batch 1, one thread, median of 20-200 calls "
-             "(while the other core ran other jobs: compare within the table). "
+             "per method, all methods interleaved in one process (compare within the table). "
              "95% Wilson intervals.", "",
              "| method | success | 95% CI | NFE | ms / chunk | parameters | BC train wall |",
              "|---|---:|---|---:|---:|---:|---:|"]
