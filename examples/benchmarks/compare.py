@@ -278,15 +278,14 @@ def plot(path: Path, args, ft: dict) -> None:
     n = args.ft_eval_episodes
     for label, runs in ft.items():
         for ax, xkey in zip(axes, ("env_steps", "wall_s"), strict=True):
-            pts: dict[float, list[float]] = {}
-            for r in runs:
-                for row in r["rows"]:
-                    if _score(row) is not None and xkey in row:
-                        pts.setdefault(round(row[xkey], -2 if xkey == "env_steps" else 0), []).append(_score(row))
-            xs = sorted(pts)
-            ys = [statistics.mean(pts[x]) for x in xs]
-            ci = [reporting.wilson_interval(round(statistics.mean(pts[x]) * n * len(pts[x])), n * len(pts[x]))
-                  for x in xs]
+            # the k-th evaluation of every seed is pooled into one point at their mean x (seeds evaluate
+            # after slightly different env-step counts, since episodes end at different times)
+            evals = [[(row[xkey], _score(row)) for row in r["rows"] if _score(row) is not None and xkey in row]
+                     for r in runs]
+            pooled = [[e[k] for e in evals if k < len(e)] for k in range(max(map(len, evals), default=0))]
+            xs = [statistics.mean(x for x, _ in pts) for pts in pooled]
+            ys = [statistics.mean(y for _, y in pts) for pts in pooled]
+            ci = [reporting.wilson_interval(round(y * n * len(pts)), n * len(pts)) for y, pts in zip(ys, pooled, strict=True)]
             line, = ax.plot(xs, ys, marker="o", ms=3, label=f"{label} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
             ax.fill_between(xs, [c[0] for c in ci], [c[1] for c in ci], color=line.get_color(), alpha=0.15)
     axes[0].set(xlabel="env steps", ylabel="held-out success", ylim=(-0.02, 1.02))
