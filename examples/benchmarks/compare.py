@@ -285,7 +285,8 @@ def plot(path: Path, args, ft: dict) -> None:
             pooled = [[e[k] for e in evals if k < len(e)] for k in range(max(map(len, evals), default=0))]
             xs = [statistics.mean(x for x, _ in pts) for pts in pooled]
             ys = [statistics.mean(y for _, y in pts) for pts in pooled]
-            ci = [reporting.wilson_interval(round(y * n * len(pts)), n * len(pts)) for y, pts in zip(ys, pooled, strict=True)]
+            ci = [reporting.wilson_interval(round(y * n * len(pts)), n * len(pts))
+                  for y, pts in zip(ys, pooled, strict=True)]
             line, = ax.plot(xs, ys, marker="o", ms=3, label=f"{label} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
             ax.fill_between(xs, [c[0] for c in ci], [c[1] for c in ci], color=line.get_color(), alpha=0.15)
     axes[0].set(xlabel="env steps", ylabel="held-out success", ylim=(-0.02, 1.02))

@@ -68,8 +68,8 @@ class FPOLoss(ClipPPOLoss):
 
     default_keys = _AcceptedKeys
 
-    def __init__(self, actor_network: FPOActor, critic_network=None, *, ratio_mode: str = "mean", cfm_reduction: str = "sum",
-                 **kwargs):
+    def __init__(self, actor_network: FPOActor, critic_network=None, *, ratio_mode: str = "mean",
+                 cfm_reduction: str = "sum", **kwargs):
         if not isinstance(actor_network, FPOActor):
             raise TypeError(f"FPOLoss needs a torchrl_ext.actors.FPOActor, got {type(actor_network).__name__}")
         if ratio_mode not in RATIO_MODES:
