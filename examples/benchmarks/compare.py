@@ -29,9 +29,12 @@ import argparse
 import json
 import shutil
 import statistics
+import sys
 from pathlib import Path
 
-from lerobot_dmpo import reporting
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling benchmarks (latency, finetune_evidence)
+
+from lerobot_dmpo import reporting  # noqa: E402
 
 BC_METHODS: dict[str, list[str]] = {
     "dmpo": [],
@@ -72,14 +75,10 @@ def latency_and_size(cells: dict[str, tuple[Path, dict]], rounds: int = 40) -> d
     every ``label -> (checkpoint, config overrides)``, timed side by side: ``latency.py``'s interleaved
     rounds (every round calls every cell, in a rotated order), so load from other processes hits all
     cells alike. About 2,000 network evaluations per cell, and at least 20 calls."""
-    import sys
-
     import torch
+    from latency import Method, run_interleaved
 
     from lerobot_dmpo.modeling_dmpo import DMPOPolicy
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from latency import Method, run_interleaved
 
     torch.set_num_threads(1)
     methods = []
@@ -174,9 +173,6 @@ def ft_stage(args, ckpts: dict | None, out: Path, *, collect_only: bool = False)
 
 
 def _gaussian(args, run_dir: Path, seed: int) -> None:
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).parent))
     from finetune_evidence import gaussian_ppo
 
     eval_every = args.ft_eval_every * 2048  # dmpo-finetune evaluates every ft_eval_every batches of 2048 steps

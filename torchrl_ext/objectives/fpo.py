@@ -134,7 +134,7 @@ class FPOLoss(ClipPPOLoss):
                                    eps.reshape(-1, d, *eps.shape[len(batch) + 1:])).reshape(*batch, d)
         diff = old - new  # the actor's losses are means over the chunk's elements
         if self.cfm_reduction == "sum":
-            diff = diff * chunk[(0,) * len(batch)].numel()
+            diff = diff * chunk.shape[len(batch):].numel()
         log_weight = diff.mean(-1, keepdim=True) if self.ratio_mode == "mean" else diff.unsqueeze(-1)
         with torch.no_grad():
             lw = log_weight.detach()
