@@ -14,8 +14,9 @@ training wall-clock. The DMPO rows come from a ``bc_study.py`` run of the same t
 
 The state-only dataset reaches LeRobot's diffusion as in ``tasks.py`` (``observation.environment_state``
 = ``observation.state``). Latency: median ms of ``predict_action_chunk`` at batch 1, one thread, DMPO
-and diffusion loaded in this process and timed interleaved. Writes ``results.json``, ``results.md``
-and ``diffusion_curve_<task>.png`` under ``--out/<task>``.
+and diffusion loaded in this process and timed interleaved. Writes ``results.json``, ``results.md``,
+``diffusion_curve_<task>.png`` (success) and ``diffusion_loss_<task>.png`` (training loss) under
+``--out/<task>``.
 """
 
 from __future__ import annotations
@@ -47,8 +48,25 @@ def _train(args, data: Path, out: Path) -> tuple[Path, str]:
         reporting.lerobot_train(data, run, steps=args.steps, batch_size=args.batch_size, seed=args.train_seed,
                                 log=log, threads=1, policy=task_bench.train_flags("diffusion"),
                                 extra_args=[f"--policy.optimizer_lr={args.lr}"], save_freq=args.save_every,
-                                log_freq=max(1, args.save_every // 10))
+                                log_freq=_log_freq(args))
     return run, log.read_text(errors="replace")
+
+
+def _log_freq(args) -> int:
+    return max(1, args.save_every // 10)
+
+
+def loss_curve(rows: list[dict], log_freq: int) -> list[tuple[int, float]]:
+    """(step, loss) of every ``lerobot-train`` log line. The step is counted from the line's position:
+    the log prints it rounded (``step:2K``), so it cannot tell 1,800 from 2,100; each line's loss is
+    LeRobot's average over the ``log_freq`` steps before it."""
+    return [((i + 1) * log_freq, r["loss"]) for i, r in enumerate(rows) if "loss" in r]
+
+
+def window_loss(curve: list[tuple[int, float]], end: int, width: int) -> float | None:
+    """Mean training loss over the steps ``(end - width, end]`` (None when no log line falls there)."""
+    vals = [v for s, v in curve if end - width < s <= end]
+    return sum(vals) / len(vals) if vals else None
 
 
 def _eval(args, ckpt: Path, out_dir: Path, data: Path, extra: list[str]) -> dict:
@@ -117,13 +135,12 @@ def main() -> None:
     env_data = task_bench.ensure_env_state_dataset(args.task, data, env_args)
 
     run, log = _train(args, env_data, out)
-    train_rows = reporting.parse_train_log(log)
+    losses = loss_curve(reporting.parse_train_log(log), _log_freq(args))
     curve = []
     for step in range(args.save_every, args.steps + 1, args.save_every):
         ckpt = run / "checkpoints" / f"{step:06d}" / "pretrained_model"
         info = _eval(args, ckpt, out / f"eval_{run.name}_{step}_ddim10", data, [])
-        near = [r for r in train_rows if r.get("step", 0) <= step]
-        curve.append({"step": step, "ddim10": info, "loss": near[-1].get("loss") if near else None})
+        curve.append({"step": step, "ddim10": info, "loss": window_loss(losses, step, args.save_every)})
         print(f"diffusion step {step:6d}  DDIM-10 {info['success_rate']:.0%}", flush=True)
     final = run / "checkpoints" / "last" / "pretrained_model"
     ddpm = None
@@ -152,7 +169,8 @@ def main() -> None:
         lat_paths["DMPO 4 steps"] = (dckpt, [("num_inference_steps", 4)])
     lat = _latency(lat_paths, obs, args.latency_repeats)
 
-    res = {"task": args.task, "args": vars(args), "curve": curve, "ddpm100_final": ddpm, "train_cpu_s": train_cpu,
+    res = {"task": args.task, "args": vars(args), "curve": curve, "loss_curve": losses, "ddpm100_final": ddpm,
+           "train_cpu_s": train_cpu,
            "latency": lat, "dmpo": dmpo_rows, "train_flags": task_bench.train_flags("diffusion")}
     (out / "results.json").write_text(json.dumps(res, indent=2, default=str))
     write_report(out, args, res)
@@ -173,10 +191,15 @@ def write_report(out: Path, args, res: dict) -> None:
              f"Wilson intervals; batch {args.batch_size}, one torch thread.", "",
              f"LeRobot `diffusion`: `lerobot-train {' '.join(res['train_flags'])} --policy.optimizer_lr={args.lr:g}`"
              f" (train CPU {res['train_cpu_s'] / 60:.1f} min for {args.steps} steps)." if res["train_cpu_s"] else "",
-             "", "| steps | training loss | DDIM-10 success |", "|---:|---:|---|"]
+             "", f"Training loss: mean of the log lines over the {args.save_every} steps before each checkpoint "
+             "(the change against the previous checkpoint's window says whether it has flattened).", "",
+             "| steps | training loss | change | DDIM-10 success |", "|---:|---:|---:|---|"]
+    prev = None
     for c in res["curve"]:
         loss = f"{c['loss']:.4f}" if c["loss"] is not None else "-"
-        lines.append(f"| {c['step']} | {loss} | {_cell(c['ddim10'])} |")
+        change = f"{c['loss'] / prev - 1:+.0%}" if c["loss"] is not None and prev else "-"
+        prev = c["loss"]
+        lines.append(f"| {c['step']} | {loss} | {change} | {_cell(c['ddim10'])} |")
     lines += ["", "| method | success | NFE | ms / chunk | parameters | training |", "|---|---|---:|---:|---:|---|"]
     for r in sorted(res["dmpo"], key=lambda r: (r["train_steps"], r.get("train_seed", 0))):
         cpu = f"{r['train_cpu_s'] / 60:.1f} CPU-min" if r.get("train_cpu_s") else "-"
@@ -202,6 +225,12 @@ def write_report(out: Path, args, res: dict) -> None:
     reporting.plot_curves(out / f"diffusion_curve_{args.task}.png", series,
                           xlabel="lerobot-train steps", ylabel=f"success ({n} held-out episodes)",
                           title=f"{args.task}: LeRobot diffusion learning curve")
+    if res.get("loss_curve"):
+        steps = [s for s, _ in res["loss_curve"]]
+        vals = [v for _, v in res["loss_curve"]]
+        reporting.plot_curves(out / f"diffusion_loss_{args.task}.png", {"training loss": (steps, vals)},
+                              xlabel="lerobot-train steps", ylabel="loss (log scale)", logy=True,
+                              title=f"{args.task}: LeRobot diffusion training loss")
     print("\n".join(lines))
 
 
