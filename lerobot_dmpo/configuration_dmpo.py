@@ -56,6 +56,9 @@ class DMPOConfig(PreTrainedConfig):
             makes ``vit_patch_size``-pixel patches; sides that are not multiples of it are padded).
         image_embed_dim: per-camera output size of the ViT.
         random_shift_pad: pixels of random-shift augmentation on images during training (0: off).
+        state_noise_std: std of Gaussian noise added to the (normalised, so in units of half the
+            min-max range) state and environment-state inputs during BC training (0: off); a
+            regulariser against memorising few demonstrations.
         time_sampler / logit_normal_mean / logit_normal_std: distribution of training times.
         uniform_time_fraction: with ``logit_normal``, the fraction of each batch drawn uniformly instead.
         flow_ratio: fraction of each batch trained with ``r = t`` (plain flow matching pairs).
@@ -118,6 +121,7 @@ class DMPOConfig(PreTrainedConfig):
     vit_heads: int = 4
     image_embed_dim: int = 128
     random_shift_pad: int = 4
+    state_noise_std: float = 0.0
 
     # MeanFlow objective (defaults are the maths module's, documented in MeanFlowLossConfig)
     time_sampler: str = MeanFlowLossConfig.time_sampler
@@ -196,7 +200,7 @@ class DMPOConfig(PreTrainedConfig):
             )
         if self.generator == "diffusion":
             self.diffusion_schedule().timesteps(self.num_inference_steps)  # 1 <= K <= T, else a clear error
-        for name in ("dispersive_weight", "random_shift_pad", "dropout", "ddim_eta"):
+        for name in ("dispersive_weight", "random_shift_pad", "dropout", "ddim_eta", "state_noise_std"):
             _check_positive(name, getattr(self, name), strict=False)
         for name in ("dispersive_tau", "dispersive_margin", "clip_sample_range", "optimizer_lr"):
             _check_positive(name, getattr(self, name))

@@ -413,6 +413,10 @@ class DMPOPolicy(PreTrainedPolicy):
             )
         _check_finite(ACTION, actions)
         obs = self.prepare_observation(batch, pad_history=False)
+        std = self.config.state_noise_std
+        if std > 0 and self.training:  # new tensors: the caller's batch is left as it was
+            obs = {k: v + std * torch.randn_like(v) if k not in self.config.image_features else v
+                   for k, v in obs.items()}
         loss, info = self.model.compute_loss({**obs, ACTION: actions})
         logs = {k: float(v) for k, v in info.items()}
         if reduction == "none":

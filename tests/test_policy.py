@@ -31,7 +31,7 @@ def _batch(cfg, b=8, seed=0):
     "field, value",
     [("dispersive_variant", "triplet"), ("dispersive_layer", "penultimate"), ("time_sampler", "beta"),
      ("target_method", "autograd"), ("generator", "ddpm"), ("n_action_steps", 20), ("horizon", 0),
-     ("flow_ratio", 2.0), ("exploration_sigma_min", 1.0), ("ema_decay", 1.0)],
+     ("flow_ratio", 2.0), ("exploration_sigma_min", 1.0), ("ema_decay", 1.0), ("state_noise_std", -0.1)],
 )
 def test_config_rejects_bad_values_naming_the_field(field, value):
     with pytest.raises(ValueError, match=field):
@@ -135,6 +135,28 @@ def test_ema_update_moves_towards_weights_and_sync():
     torch.testing.assert_close(policy.ema_model.velocity.out_proj.weight, 0.9 * before + 0.1 * w.detach())
     policy.sync_ema_from_model()
     torch.testing.assert_close(policy.ema_model.velocity.out_proj.weight, w.detach(), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("std", [0.0, 0.2])
+def test_state_noise_is_added_to_states_in_training_only(std):
+    torch.manual_seed(0)
+    cfg = _cfg({**STATE, **CAM}, state_noise_std=std)
+    policy = DMPOPolicy(cfg)
+    batch = _batch(cfg, b=256)
+    before = {k: v.clone() for k, v in batch.items()}
+    seen = []
+    real = policy.model.compute_loss
+    policy.model.compute_loss = lambda b: (seen.append(b), real(b))[1]
+    policy.train()
+    policy(batch)
+    policy.eval()
+    policy(batch)
+    assert all(torch.equal(batch[k], before[k]) for k in batch)  # the caller's batch is untouched
+    (train_in, eval_in) = seen
+    diff = train_in["observation.state"] - batch["observation.state"]
+    assert diff.std().item() == pytest.approx(std, abs=0.01) and abs(diff.mean().item()) < 0.01
+    assert torch.equal(train_in["observation.images.top"], batch["observation.images.top"])  # images: no noise
+    assert torch.equal(eval_in["observation.state"], batch["observation.state"])  # evaluation: no noise
 
 
 def test_random_shift_is_a_translation():

@@ -65,6 +65,8 @@ VARIANTS.update({
     "rec_finite_difference": [*_RECIPE, "--policy.target_method=finite_difference"],
     "rec_batch_256": [*_RECIPE, "--batch_size=256"],
     "rec_dropout_0.1": [*_RECIPE, "--policy.dropout=0.1"],
+    "rec_state_noise_0.05": [*_RECIPE, "--policy.state_noise_std=0.05"],
+    "rec_state_noise_0.1": [*_RECIPE, "--policy.state_noise_std=0.1"],
     "rec_no_dispersive": [*_RECIPE, "--policy.dispersive_variant=none"],
     # the dispersive study: where the features are taken (the recipe: the observation embedding) and the loss
     "rec_disp_early": [*_RECIPE, "--policy.dispersive_layer=early"],
