@@ -192,16 +192,57 @@ def write(out: Path, args, results: list[dict]) -> None:
     for (name, steps), rs in groups.items():
         cells, rates = [], []
         for k in (1, 4):
-            succ = sum(r[f"{k}-step"]["successes"] for r in rs)
-            n_ep = sum(r[f"{k}-step"]["n_episodes"] for r in rs)
-            lo, hi = reporting.wilson_interval(succ, n_ep)
-            rates.append(succ / n_ep)
-            cells.append(f"{succ / n_ep:.1%} [{lo:.0%}, {hi:.0%}]")
+            rate, lo, hi, n_ep = pooled(rs, k)
+            rates.append(rate)
+            cells.append(f"{rate:.1%} [{lo:.0%}, {hi:.0%}]")
         lines.append(f"| {name} | {steps} | {len(rs)} | {n_ep} | {cells[0]} | {cells[1]} | "
                      f"{100 * (rates[1] - rates[0]):+.1f} |")
     (out / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     plot_pooled(out / f"one_vs_four_{args.task}.png", groups, args.task)
+    plot_learning_curves(out / f"learning_curve_{args.task}.png", groups, args.task)
+
+
+def pooled(rows: list[dict], k: int) -> tuple[float, float, float, int]:
+    """Success rate, Wilson interval and episode count of ``k``-step evaluations pooled over training seeds."""
+    succ = sum(r[f"{k}-step"]["successes"] for r in rows)
+    n_ep = sum(r[f"{k}-step"]["n_episodes"] for r in rows)
+    lo, hi = reporting.wilson_interval(succ, n_ep)
+    return succ / n_ep, lo, hi, n_ep
+
+
+def plot_learning_curves(path: Path, groups: dict[tuple[str, int], list[dict]], task: str,
+                         min_budgets: int = 3) -> Path | None:
+    """Pooled 1- and 4-step success against training steps for every variant run at ``min_budgets`` or more
+    budgets (none: no file)."""
+    budgets: dict[str, list[int]] = {}
+    for name, steps in groups:
+        budgets.setdefault(name, []).append(steps)
+    curves = {name: sorted(b) for name, b in budgets.items() if len(b) >= min_budgets}
+    if not curves:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=120)
+    for name, steps in curves.items():
+        for k, style in ((1, "-"), (4, "--")):
+            pts = [pooled(groups[(name, s)], k) for s in steps]
+            err = [[r - lo for r, lo, _, _ in pts], [hi - r for r, _, hi, _ in pts]]
+            ax.errorbar(steps, [p[0] for p in pts], yerr=err, ls=style, marker="o", ms=3, capsize=3,
+                        label=f"{name}, {k} step{'s' if k > 1 else ''}")
+    ax.set_xlabel("lerobot-train steps (each point its own run, cosine schedule to 0)")
+    ax.set_ylabel("success (held-out seeds)")
+    ax.set_ylim(0, 1.05)
+    ax.set_title(f"{task}: BC learning curve (pooled over seeds, 95% CI)", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
 
 
 def plot_pooled(path: Path, groups: dict[tuple[str, int], list[dict]], task: str) -> None:
@@ -216,12 +257,10 @@ def plot_pooled(path: Path, groups: dict[tuple[str, int], list[dict]], task: str
     for j, k in enumerate((1, 4)):
         rates, err = [], [[], []]
         for key in keys:
-            succ = sum(r[f"{k}-step"]["successes"] for r in groups[key])
-            n_ep = sum(r[f"{k}-step"]["n_episodes"] for r in groups[key])
-            lo, hi = reporting.wilson_interval(succ, n_ep)
-            rates.append(succ / n_ep)
-            err[0].append(succ / n_ep - lo)
-            err[1].append(hi - succ / n_ep)
+            rate, lo, hi, _ = pooled(groups[key], k)
+            rates.append(rate)
+            err[0].append(rate - lo)
+            err[1].append(hi - rate)
         xs = [i + (j - 0.5) * 0.38 for i in range(len(keys))]
         ax.bar(xs, rates, width=0.38, yerr=err, capsize=3, label=f"{k} step{'s' if k > 1 else ''}")
     ax.set_xticks(range(len(keys)))
