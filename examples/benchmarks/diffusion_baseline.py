@@ -98,7 +98,9 @@ def _latency(paths: dict[str, tuple[Path, list[str]]], obs: dict, repeats: int) 
                 t0 = time.perf_counter()
                 pol.predict_action_chunk(batch)
                 times[name].append(1e3 * (time.perf_counter() - t0))
-    params = {n: sum(p.numel() for p in pol.parameters()) for n, pol in policies.items()}
+    # the network that acts (dmpo also holds its EMA copy and the trained weights: count one of them)
+    params = {n: sum(p.numel() for p in (pol.inference_model if hasattr(pol, "inference_model") else pol)
+                     .parameters()) for n, pol in policies.items()}
     return {n: {"ms": statistics.median(t[2:]), "params": params[n]} for n, t in times.items()}
 
 
