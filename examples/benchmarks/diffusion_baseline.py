@@ -122,9 +122,15 @@ def main() -> None:
     p.add_argument("--dmpo-variant", default="obs2_mix_0.25", help="bc_study variant shown beside diffusion")
     p.add_argument("--out", default="outputs/benchmarks/diffusion_baseline")
     p.add_argument("--latency-repeats", type=int, default=30)
+    p.add_argument("--report-only", action="store_true",
+                   help="rewrite results.md and the plots from the results.json in --out, run nothing")
     args = p.parse_args()
     if args.save_every < 1 or args.steps % args.save_every:
         p.error("--steps must be a multiple of --save-every")
+    if args.report_only:
+        out = Path(args.out).resolve() / args.task
+        write_report(out, args, json.loads((out / "results.json").read_text()))
+        return
 
     study = Path(args.bc_study).resolve() / args.task
     out = Path(args.out).resolve() / args.task
@@ -202,6 +208,14 @@ def write_report(out: Path, args, res: dict) -> None:
         change = f"{c['loss'] / prev - 1:+.0%}" if c["loss"] is not None and prev else "-"
         prev = c["loss"]
         lines.append(f"| {c['step']} | {loss} | {change} | {_cell(c['ddim10'])} |")
+    if res["train_cpu_s"] and res["dmpo"]:
+        per_step = res["train_cpu_s"] / args.steps
+        top = max((r for r in res["dmpo"] if r.get("train_cpu_s")), key=lambda r: r["train_steps"], default=None)
+        if top:
+            lines += ["", f"Train CPU per step: diffusion {per_step:.2f} s, DMPO ({args.dmpo_variant}, "
+                      f"{top['train_steps']} steps) {top['train_cpu_s'] / top['train_steps']:.2f} s; in DMPO's "
+                      f"{top['train_cpu_s'] / 60:.1f} CPU-min diffusion trains about "
+                      f"{top['train_cpu_s'] / per_step:.0f} steps."]
     lines += ["", "| method | success | NFE | ms / chunk | parameters | training |", "|---|---|---:|---:|---:|---|"]
     for r in sorted(res["dmpo"], key=lambda r: (r["train_steps"], r.get("train_seed", 0))):
         cpu = f"{r['train_cpu_s'] / 60:.1f} CPU-min" if r.get("train_cpu_s") else "-"
