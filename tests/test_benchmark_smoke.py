@@ -102,7 +102,7 @@ def test_one_step_gap_study_runs_and_reports_every_sampler_count(tmp_path):
 def test_bc_study_trains_evaluates_one_and_four_steps_on_held_out_seeds(tmp_path):
     script = SCRIPT.parent / "bc_study.py"
     cmd = [sys.executable, str(script), "--task", "FetchReach-v4", "--demos", "2", "--steps", "4", "--batch-size", "8",
-           "--eval-episodes", "2", "--variants", "logit_normal", "--out", str(tmp_path)]
+           "--eval-episodes", "2", "--variants", "logit_normal", "--eval-variants", "act2", "--out", str(tmp_path)]
     proc = subprocess.run(cmd, env=TEST_ENV, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     (row,) = json.loads((tmp_path / "FetchReach-v4" / "results.json").read_text())
@@ -110,9 +110,21 @@ def test_bc_study_trains_evaluates_one_and_four_steps_on_held_out_seeds(tmp_path
         ev = row[f"{k}-step"]
         assert ev["n_episodes"] == 2 and 0.0 <= ev["success_rate"] <= 1.0
         assert ev["seeds"]["eval_seeds"] == [1_000_000, 1_000_001] and ev["seeds"]["recorded_seeds"] == [0, 1]
+    ev = row["eval_variants"]["act2"]  # the same checkpoint re-planning every 2 actions
+    assert ev["n_episodes"] == 2 and ev["seeds"]["eval_seeds"] == [1_000_000, 1_000_001]
+    log = (tmp_path / "FetchReach-v4" / "logs" / "eval_eval_logit_normal_4_k1_act2.log").read_text()
+    assert "--policy.n_action_steps=2" in log and "--policy.num_inference_steps=1" in log
     md = (tmp_path / "FetchReach-v4" / "results.md").read_text()
     assert "Pooled over training seeds" in md and "| logit_normal | 4 | 1 | 2 |" in md
+    assert "Inference-time overrides" in md and "| logit_normal | 4 | 1 |" in md.split("Inference-time overrides")[1]
     assert (tmp_path / "FetchReach-v4" / "one_vs_four_FetchReach-v4.png").is_file()
+
+
+def test_bc_study_refuses_an_unknown_inference_time_override(tmp_path):
+    cmd = [sys.executable, str(SCRIPT.parent / "bc_study.py"), "--eval-variants", "act2,act99", "--out", str(tmp_path)]
+    proc = subprocess.run(cmd, env=TEST_ENV, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "unknown --eval-variants ['act99']" in proc.stderr
+    assert not any(tmp_path.iterdir())  # refused before recording anything
 
 
 @pytest.mark.slow  # the dispersive study's pixel path: record, train and evaluate from the camera

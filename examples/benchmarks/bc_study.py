@@ -78,6 +78,16 @@ VARIANTS.update({
 })
 
 
+# name -> lerobot-eval overrides of a trained checkpoint (one MeanFlow step), for inference-time settings that
+# need no retraining: how many actions of each chunk run before the policy re-plans.
+EVAL_VARIANTS: dict[str, list[str]] = {
+    "act1": ["--policy.n_action_steps=1"],
+    "act2": ["--policy.n_action_steps=2"],
+    "act6": ["--policy.n_action_steps=6"],
+    "act8": ["--policy.n_action_steps=8"],
+}
+
+
 def _tag(name: str, steps: int, train_seed: int) -> str:
     return f"{name}_{steps}" + (f"_s{train_seed}" if train_seed else "")
 
@@ -152,10 +162,15 @@ def run_variant(args, name: str, data: Path, out: Path, steps: int, train_seed: 
     for k in (1, 4):
         res[f"{k}-step"] = evaluate(args, data, tr["checkpoint"], out / f"eval_{_tag(name, steps, train_seed)}_k{k}",
                                     [f"--policy.num_inference_steps={k}"])
+    for ev in args.eval_variants:
+        res.setdefault("eval_variants", {})[ev] = evaluate(
+            args, data, tr["checkpoint"], out / f"eval_{_tag(name, steps, train_seed)}_k1_{ev}",
+            ["--policy.num_inference_steps=1", *EVAL_VARIANTS[ev]])
     last = tr["train_rows"][-1] if tr["train_rows"] else {}
     res["final_meanflow_loss"] = last.get("meanflow_loss")
     print(f"{name:28s} steps {steps:5d} seed {train_seed}  1-step {res['1-step']['success_rate']:.0%}  "
-          f"4-step {res['4-step']['success_rate']:.0%}", flush=True)
+          f"4-step {res['4-step']['success_rate']:.0%}"
+          + "".join(f"  {ev} {e['success_rate']:.0%}" for ev, e in res.get("eval_variants", {}).items()), flush=True)
     return res
 
 
@@ -197,16 +212,49 @@ def write(out: Path, args, results: list[dict]) -> None:
             cells.append(f"{rate:.1%} [{lo:.0%}, {hi:.0%}]")
         lines.append(f"| {name} | {steps} | {len(rs)} | {n_ep} | {cells[0]} | {cells[1]} | "
                      f"{100 * (rates[1] - rates[0]):+.1f} |")
+    lines += _eval_variant_table(groups)
     (out / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     plot_pooled(out / f"one_vs_four_{args.task}.png", groups, args.task)
     plot_learning_curves(out / f"learning_curve_{args.task}.png", groups, args.task)
 
 
-def pooled(rows: list[dict], k: int) -> tuple[float, float, float, int]:
-    """Success rate, Wilson interval and episode count of ``k``-step evaluations pooled over training seeds."""
-    succ = sum(r[f"{k}-step"]["successes"] for r in rows)
-    n_ep = sum(r[f"{k}-step"]["n_episodes"] for r in rows)
+def _eval_variant_table(groups: dict[tuple[str, int], list[dict]]) -> list[str]:
+    """Markdown lines: pooled one-step success of each checkpoint group under every inference-time override
+    all its runs were evaluated with (none: no lines)."""
+    names = sorted({ev for rs in groups.values() for r in rs for ev in r.get("eval_variants", {})})
+    if not names:
+        return []
+    lines = ["", "Inference-time overrides of the same checkpoints (1 step, pooled over training seeds; "
+             "each column's `lerobot-eval` overrides: "
+             + "; ".join(f"{ev}: `{' '.join(EVAL_VARIANTS[ev])}`" for ev in names) + "):", "",
+             "| variant | train steps | seeds | 1 step (as trained) | " + " | ".join(names) + " |",
+             "|---|---:|---:|---|" + "---|" * len(names)]
+    for (name, steps), rs in groups.items():
+        have = [ev for ev in names if all(ev in r.get("eval_variants", {}) for r in rs)]
+        if not have:
+            continue
+        cells = []
+        for k in (1, *names):
+            if k != 1 and k not in have:
+                cells.append("-")
+                continue
+            rate, lo, hi, _ = pooled(rs, k)
+            cells.append(f"{rate:.1%} [{lo:.0%}, {hi:.0%}]")
+        lines.append(f"| {name} | {steps} | {len(rs)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _evaluation(row: dict, k: int | str) -> dict:
+    """The evaluation of ``row`` with ``k`` MeanFlow steps (an int) or under the inference-time override ``k``."""
+    return row[f"{k}-step"] if isinstance(k, int) else row["eval_variants"][k]
+
+
+def pooled(rows: list[dict], k: int | str) -> tuple[float, float, float, int]:
+    """Success rate, Wilson interval and episode count of ``k``-step evaluations (or of the inference-time
+    override ``k``, a name of ``EVAL_VARIANTS``) pooled over training seeds."""
+    succ = sum(_evaluation(r, k)["successes"] for r in rows)
+    n_ep = sum(_evaluation(r, k)["n_episodes"] for r in rows)
     lo, hi = reporting.wilson_interval(succ, n_ep)
     return succ / n_ep, lo, hi, n_ep
 
@@ -284,6 +332,9 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--eval-episodes", type=int, default=100)
     p.add_argument("--variants", default="default,logit_normal")
+    p.add_argument("--eval-variants", default="",
+                   help=f"comma-separated inference-time overrides to evaluate every checkpoint with as well "
+                        f"(one step): {', '.join(EVAL_VARIANTS)}")
     p.add_argument("--parallel", type=int, default=2)
     p.add_argument("--obs-type", default="state", choices=("state", "pixels_agent_pos"),
                    help="observations recorded, trained on and evaluated (pixels: the task's camera + state)")
@@ -298,11 +349,18 @@ def main() -> None:
     if args.list:
         for k, v in VARIANTS.items():
             print(f"{k:28s} {' '.join(v) or '(defaults)'}")
+        print("\ninference-time overrides (--eval-variants):")
+        for k, v in EVAL_VARIANTS.items():
+            print(f"{k:28s} {' '.join(v)}")
         return
     names = args.variants.split(",")
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
         raise SystemExit(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
+    args.eval_variants = [e for e in args.eval_variants.split(",") if e]
+    unknown = [e for e in args.eval_variants if e not in EVAL_VARIANTS]
+    if unknown:
+        raise SystemExit(f"unknown --eval-variants {unknown}; choose from {list(EVAL_VARIANTS)}")
     out = study_dir(args)
     if args.report_only:
         write(out, args, json.loads((out / "results.json").read_text()))
