@@ -70,6 +70,10 @@ class DMPOConfig(PreTrainedConfig):
         frozen_chain_steps: the first steps of the chain that run the frozen pre-trained network
             (``frozen_model``); set by DPPO fine-tuning of the last steps only, 0 otherwise.
         clip_sample_range: actions are clamped to ``[-range, range]`` in normalised units.
+        hold_noise: ``select_action`` draws the initial noise ``e`` once per episode (at the first
+            chunk after ``reset``) and reuses it for every chunk of the episode, so successive chunks
+            come from the same draw instead of re-choosing among the demonstrations' strategies at each
+            re-plan; ``False`` draws a fresh ``e`` per chunk. An explicit ``noise`` argument wins.
         dispersive_variant: ``"none"`` or one of ``infonce_l2``, ``infonce_cosine``, ``hinge``,
             ``covariance``.
         dispersive_weight / dispersive_tau / dispersive_margin: lambda, temperature and hinge margin.
@@ -139,6 +143,7 @@ class DMPOConfig(PreTrainedConfig):
     num_inference_steps: int = 1
     frozen_chain_steps: int = 0
     clip_sample_range: float = 1.0
+    hold_noise: bool = False
 
     # Dispersive regularisation
     dispersive_variant: str = "infonce_l2"

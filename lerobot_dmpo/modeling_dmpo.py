@@ -317,6 +317,7 @@ class DMPOPolicy(PreTrainedPolicy):
         """Clear observation and action queues; call on every ``env.reset()``."""
         self._queues = {k: deque(maxlen=self.config.n_obs_steps) for k in self.model.input_keys}
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
+        self._held_noise: Tensor | None = None  # ``hold_noise``: this episode's e
 
     @torch.no_grad()
     def update(self) -> None:
@@ -395,10 +396,23 @@ class DMPOPolicy(PreTrainedPolicy):
             _check_finite(key, batch[key])
         self._queues = populate_queues(self._queues, {k: batch[k] for k in self.model.input_keys})
         if len(self._queues[ACTION]) == 0:
+            if noise is None and self.config.hold_noise:
+                noise = self._episode_noise(batch[self.model.input_keys[0]].shape[0])
             chunk = self.predict_action_chunk(batch, noise=noise)
             start = self.config.n_obs_steps - 1
             self._queues[ACTION].extend(chunk[:, start : start + self.config.n_action_steps].transpose(0, 1))
         return self._queues[ACTION].popleft()
+
+    def _episode_noise(self, b: int) -> Tensor:
+        """This episode's initial noise for ``b`` envs (``(B, horizon, A)``, or ``(K, B, horizon, A)`` with
+        best-of-K), drawn at the first chunk after ``reset`` and reused until the next one."""
+        k = self.config.num_action_candidates
+        shape = (b, self.config.horizon, self.model.action_dim)
+        shape = (k, *shape) if k > 1 else shape
+        if self._held_noise is None or tuple(self._held_noise.shape) != shape:
+            p = next(self.inference_model.parameters())
+            self._held_noise = torch.randn(shape, device=p.device, dtype=p.dtype)
+        return self._held_noise
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict[str, float]]:
         """BC training loss. ``reduction="none"`` returns the per-sample loss ``(B,)``."""

@@ -159,6 +159,23 @@ def test_state_noise_is_added_to_states_in_training_only(std):
     assert torch.equal(eval_in["observation.state"], batch["observation.state"])  # evaluation: no noise
 
 
+@pytest.mark.parametrize("hold", [False, True])
+def test_hold_noise_reuses_one_draw_per_episode(hold):
+    torch.manual_seed(0)
+    policy = DMPOPolicy(_cfg(n_action_steps=1, hold_noise=hold)).eval()  # re-plans at every call
+    obs = {"observation.state": torch.rand(3, 6, generator=torch.Generator().manual_seed(1))}
+    before = obs["observation.state"].clone()
+    first = [policy.select_action(obs) for _ in range(3)]  # the same observation every step
+    policy.reset()
+    second = policy.select_action(obs)
+    assert torch.equal(obs["observation.state"], before)
+    same = [torch.equal(first[0], a) for a in first[1:]]
+    assert same == [hold, hold]  # held: one e per episode, so the same chunk; else a fresh e per chunk
+    assert not torch.equal(first[0], second)  # a new episode draws a new e
+    policy.reset()  # an episode with another number of envs gets a draw of its size
+    assert policy.select_action({"observation.state": obs["observation.state"][:2]}).shape == (2, 2)
+
+
 def test_random_shift_is_a_translation():
     img = torch.arange(2 * 3 * 8 * 8, dtype=torch.float32).reshape(2, 3, 8, 8)
     out = random_shift(img, pad=2, generator=torch.Generator().manual_seed(0))

@@ -79,12 +79,18 @@ VARIANTS.update({
 
 
 # name -> lerobot-eval overrides of a trained checkpoint (one MeanFlow step), for inference-time settings that
-# need no retraining: how many actions of each chunk run before the policy re-plans.
+# need no retraining: how many actions of each chunk run before the policy re-plans, and whether each
+# re-plan draws a fresh initial noise or reuses the episode's (``hold_noise``).
+_HOLD = ["--policy.hold_noise=true"]
 EVAL_VARIANTS: dict[str, list[str]] = {
     "act1": ["--policy.n_action_steps=1"],
     "act2": ["--policy.n_action_steps=2"],
     "act6": ["--policy.n_action_steps=6"],
     "act8": ["--policy.n_action_steps=8"],
+    "hold": _HOLD,
+    "act1_hold": ["--policy.n_action_steps=1", *_HOLD],
+    "act2_hold": ["--policy.n_action_steps=2", *_HOLD],
+    "act8_hold": ["--policy.n_action_steps=8", *_HOLD],
 }
 
 
