@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -74,6 +75,10 @@ class DMPOConfig(PreTrainedConfig):
             chunk after ``reset``) and reuses it for every chunk of the episode, so successive chunks
             come from the same draw instead of re-choosing among the demonstrations' strategies at each
             re-plan; ``False`` draws a fresh ``e`` per chunk. An explicit ``noise`` argument wins.
+        temporal_ensemble_coeff: ``None`` executes ``n_action_steps`` actions of each chunk; a number
+            re-plans at every step (needs ``n_action_steps=1``) and executes ACT's temporal ensemble of
+            all chunks predicted for that step, weighted ``exp(-coeff * i)`` with ``i = 0`` the oldest
+            (LeRobot's ``ACTTemporalEnsembler``; ACT uses 0.01).
         dispersive_variant: ``"none"`` or one of ``infonce_l2``, ``infonce_cosine``, ``hinge``,
             ``covariance``.
         dispersive_weight / dispersive_tau / dispersive_margin: lambda, temperature and hinge margin.
@@ -144,6 +149,7 @@ class DMPOConfig(PreTrainedConfig):
     frozen_chain_steps: int = 0
     clip_sample_range: float = 1.0
     hold_noise: bool = False
+    temporal_ensemble_coeff: float | None = None
 
     # Dispersive regularisation
     dispersive_variant: str = "infonce_l2"
@@ -195,6 +201,15 @@ class DMPOConfig(PreTrainedConfig):
             raise ValueError(
                 f"`n_action_steps`={self.n_action_steps} must be <= horizon - n_obs_steps + 1 "
                 f"= {self.horizon - self.n_obs_steps + 1}"
+            )
+        coeff = self.temporal_ensemble_coeff
+        if coeff is not None and (isinstance(coeff, bool) or not isinstance(coeff, (int, float))
+                                  or not math.isfinite(coeff)):
+            raise ValueError(f"`temporal_ensemble_coeff` must be a finite number or None, got {coeff!r}")
+        if self.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
+            raise ValueError(
+                f"`temporal_ensemble_coeff`={self.temporal_ensemble_coeff} re-plans at every step and needs "
+                f"`n_action_steps`=1, got {self.n_action_steps}"
             )
         if self.vit_width % self.vit_heads:
             raise ValueError(f"`vit_width`={self.vit_width} must be divisible by `vit_heads`={self.vit_heads}")

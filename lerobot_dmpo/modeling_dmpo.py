@@ -9,6 +9,7 @@ from collections import deque
 from pathlib import Path
 
 import torch
+from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION
@@ -318,6 +319,9 @@ class DMPOPolicy(PreTrainedPolicy):
         self._queues = {k: deque(maxlen=self.config.n_obs_steps) for k in self.model.input_keys}
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
         self._held_noise: Tensor | None = None  # ``hold_noise``: this episode's e
+        coeff = self.config.temporal_ensemble_coeff
+        self._ensembler = None if coeff is None else ACTTemporalEnsembler(
+            coeff, self.config.horizon - self.config.n_obs_steps + 1)
 
     @torch.no_grad()
     def update(self) -> None:
@@ -400,6 +404,8 @@ class DMPOPolicy(PreTrainedPolicy):
                 noise = self._episode_noise(batch[self.model.input_keys[0]].shape[0])
             chunk = self.predict_action_chunk(batch, noise=noise)
             start = self.config.n_obs_steps - 1
+            if self._ensembler is not None:  # a chunk per step; the action is the ensemble for this step
+                return self._ensembler.update(chunk[:, start:])
             self._queues[ACTION].extend(chunk[:, start : start + self.config.n_action_steps].transpose(0, 1))
         return self._queues[ACTION].popleft()
 

@@ -31,7 +31,8 @@ def _batch(cfg, b=8, seed=0):
     "field, value",
     [("dispersive_variant", "triplet"), ("dispersive_layer", "penultimate"), ("time_sampler", "beta"),
      ("target_method", "autograd"), ("generator", "ddpm"), ("n_action_steps", 20), ("horizon", 0),
-     ("flow_ratio", 2.0), ("exploration_sigma_min", 1.0), ("ema_decay", 1.0), ("state_noise_std", -0.1)],
+     ("flow_ratio", 2.0), ("exploration_sigma_min", 1.0), ("ema_decay", 1.0), ("state_noise_std", -0.1),
+     ("temporal_ensemble_coeff", 0.01), ("temporal_ensemble_coeff", float("nan"))],
 )
 def test_config_rejects_bad_values_naming_the_field(field, value):
     with pytest.raises(ValueError, match=field):
@@ -174,6 +175,25 @@ def test_hold_noise_reuses_one_draw_per_episode(hold):
     assert not torch.equal(first[0], second)  # a new episode draws a new e
     policy.reset()  # an episode with another number of envs gets a draw of its size
     assert policy.select_action({"observation.state": obs["observation.state"][:2]}).shape == (2, 2)
+
+
+def test_temporal_ensemble_averages_every_chunk_predicted_for_the_step():
+    torch.manual_seed(0)
+    coeff = 0.5
+    policy = DMPOPolicy(_cfg(n_action_steps=1, temporal_ensemble_coeff=coeff)).eval()
+    obs = {"observation.state": torch.rand(3, 6, generator=torch.Generator().manual_seed(1))}
+    g = torch.Generator().manual_seed(2)
+    noises = [torch.randn(3, policy.config.horizon, 2, generator=g) for _ in range(3)]
+    start = policy.config.n_obs_steps - 1
+    chunks = [policy.predict_action_chunk(obs, noise=e)[:, start:] for e in noises]  # what each step plans
+    acts = [policy.select_action(obs, noise=e) for e in noises]
+    w = torch.exp(-coeff * torch.arange(3.0))  # w[0]: the oldest chunk
+    for step in range(3):
+        expected = sum(w[i] * chunks[i][:, step - i] for i in range(step + 1)) / w[: step + 1].sum()
+        torch.testing.assert_close(acts[step], expected)
+    assert not torch.allclose(acts[1], chunks[1][:, 0])  # an ensemble, not the newest chunk alone
+    policy.reset()  # a new episode starts from its first chunk alone
+    torch.testing.assert_close(policy.select_action(obs, noise=noises[2]), chunks[2][:, 0])
 
 
 def test_random_shift_is_a_translation():

@@ -80,7 +80,8 @@ VARIANTS.update({
 
 # name -> lerobot-eval overrides of a trained checkpoint (one MeanFlow step), for inference-time settings that
 # need no retraining: how many actions of each chunk run before the policy re-plans, and whether each
-# re-plan draws a fresh initial noise or reuses the episode's (``hold_noise``).
+# re-plan draws a fresh initial noise or reuses the episode's (``hold_noise``), or re-planning at every step
+# and executing ACT's temporal ensemble of the overlapping chunks (``temporal_ensemble_coeff``).
 _HOLD = ["--policy.hold_noise=true"]
 EVAL_VARIANTS: dict[str, list[str]] = {
     "act1": ["--policy.n_action_steps=1"],
@@ -91,6 +92,8 @@ EVAL_VARIANTS: dict[str, list[str]] = {
     "act1_hold": ["--policy.n_action_steps=1", *_HOLD],
     "act2_hold": ["--policy.n_action_steps=2", *_HOLD],
     "act8_hold": ["--policy.n_action_steps=8", *_HOLD],
+    "ensemble_0.01": ["--policy.n_action_steps=1", "--policy.temporal_ensemble_coeff=0.01"],
+    "ensemble_0.1": ["--policy.n_action_steps=1", "--policy.temporal_ensemble_coeff=0.1"],
 }
 
 
