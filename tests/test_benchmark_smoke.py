@@ -117,6 +117,15 @@ def test_bc_study_trains_evaluates_one_and_four_steps_on_held_out_seeds(tmp_path
     md = (tmp_path / "FetchReach-v4" / "results.md").read_text()
     assert "Pooled over training seeds" in md and "| logit_normal | 4 | 1 | 2 |" in md
     assert "Inference-time overrides" in md and "| logit_normal | 4 | 1 |" in md.split("Inference-time overrides")[1]
+    # a confirmation on other held-out seeds reuses the checkpoint and writes its own table beside the first
+    proc = subprocess.run([*cmd, "--eval-seed", "2000000"], env=TEST_ENV, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    assert "lerobot-train" not in proc.stdout  # trained once
+    (confirm,) = json.loads((tmp_path / "FetchReach-v4" / "results_evalseed2000000.json").read_text())
+    assert confirm["1-step"]["seeds"]["eval_seeds"] == [2_000_000, 2_000_001]
+    assert confirm["eval_variants"]["act2"]["seeds"]["eval_seeds"] == [2_000_000, 2_000_001]
+    assert json.loads((tmp_path / "FetchReach-v4" / "results.json").read_text())[0]["1-step"]["seeds"] == \
+        row["1-step"]["seeds"]  # the default-seed table is left as it was
     assert (tmp_path / "FetchReach-v4" / "one_vs_four_FetchReach-v4.png").is_file()
 
 

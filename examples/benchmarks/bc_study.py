@@ -94,6 +94,8 @@ EVAL_VARIANTS: dict[str, list[str]] = {
     "act8_hold": ["--policy.n_action_steps=8", *_HOLD],
     "ensemble_0.01": ["--policy.n_action_steps=1", "--policy.temporal_ensemble_coeff=0.01"],
     "ensemble_0.1": ["--policy.n_action_steps=1", "--policy.temporal_ensemble_coeff=0.1"],
+    "ensemble_0.01_4steps": ["--policy.n_action_steps=1", "--policy.temporal_ensemble_coeff=0.01",
+                             "--policy.num_inference_steps=4"],
 }
 
 
@@ -157,7 +159,7 @@ def evaluate(args, data: Path, ckpt: str, out_dir: Path, extra_args: list[str]) 
         info = reporting.read_eval_info(out_dir)
     else:
         info = reporting.lerobot_eval(ckpt, suite=get_task(args.task).suite, task=args.task,
-                                      n_episodes=args.eval_episodes, seed=reporting.held_out_seed(args.seed),
+                                      n_episodes=args.eval_episodes, seed=_eval_seed(args),
                                       out=out_dir, log=out_dir.parent / "logs" / f"eval_{out_dir.name}.log",
                                       threads=1, extra_args=[*_env_args(args), *extra_args])
     info["seeds"] = reporting.check_held_out(data, out_dir)
@@ -168,12 +170,13 @@ def run_variant(args, name: str, data: Path, out: Path, steps: int, train_seed: 
     tr = train(args, name, data, out, steps, train_seed)
     res = {"variant": name, "train_steps": steps, "train_seed": train_seed, "overrides": VARIANTS[name],
            "train_wall_s": tr["train_wall_s"], "train_cpu_s": tr["train_cpu_s"]}
+    tag, suffix = _tag(name, steps, train_seed), _seed_suffix(args)
     for k in (1, 4):
-        res[f"{k}-step"] = evaluate(args, data, tr["checkpoint"], out / f"eval_{_tag(name, steps, train_seed)}_k{k}",
+        res[f"{k}-step"] = evaluate(args, data, tr["checkpoint"], out / f"eval_{tag}_k{k}{suffix}",
                                     [f"--policy.num_inference_steps={k}"])
     for ev in args.eval_variants:
         res.setdefault("eval_variants", {})[ev] = evaluate(
-            args, data, tr["checkpoint"], out / f"eval_{_tag(name, steps, train_seed)}_k1_{ev}",
+            args, data, tr["checkpoint"], out / f"eval_{tag}_k1_{ev}{suffix}",
             ["--policy.num_inference_steps=1", *EVAL_VARIANTS[ev]])
     last = tr["train_rows"][-1] if tr["train_rows"] else {}
     res["final_meanflow_loss"] = last.get("meanflow_loss")
@@ -183,15 +186,28 @@ def run_variant(args, name: str, data: Path, out: Path, steps: int, train_seed: 
     return res
 
 
+def _eval_seed(args) -> int:
+    """First env seed of the evaluations (``diffusion_baseline.py``'s arguments have no ``eval_seed``)."""
+    seed = getattr(args, "eval_seed", None)
+    return reporting.held_out_seed(args.seed) if seed is None else seed
+
+
+def _seed_suffix(args) -> str:
+    """File-name suffix of an evaluation on other held-out seeds than the default ``seed + 1,000,000``
+    (a confirmation run), so its evaluations and tables sit beside the default ones."""
+    return "" if _eval_seed(args) == reporting.held_out_seed(args.seed) else f"_evalseed{_eval_seed(args)}"
+
+
 def write(out: Path, args, results: list[dict]) -> None:
     results.sort(key=lambda r: (r["variant"], r["train_steps"], r.get("train_seed", 0)))
-    (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
+    suffix = _seed_suffix(args)
+    (out / f"results{suffix}.json").write_text(json.dumps(results, indent=2, default=str))
     n = args.eval_episodes
     lines = [
         f"# BC study on {args.task}{_obs_label(args)}: {args.demos} demonstrations "
         f"(env seeds {args.seed}-{args.seed + args.demos - 1}), "
         f"batch {args.batch_size}, `lerobot-eval` over {n} held-out episodes per cell "
-        f"(env seeds {reporting.held_out_seed(args.seed)}-{reporting.held_out_seed(args.seed) + n - 1}), "
+        f"(env seeds {args.eval_seed}-{args.eval_seed + n - 1}), "
         "95% Wilson intervals. Train wall: elapsed time (other jobs may have shared the two cores); train CPU: "
         "user + system CPU time of the lerobot-train process (one torch thread; '-' where not recorded).", "",
         "| variant | overrides | train steps | train seed | train wall | train CPU | 1 step | 4 steps (same checkpoint) "
@@ -222,10 +238,10 @@ def write(out: Path, args, results: list[dict]) -> None:
         lines.append(f"| {name} | {steps} | {len(rs)} | {n_ep} | {cells[0]} | {cells[1]} | "
                      f"{100 * (rates[1] - rates[0]):+.1f} |")
     lines += _eval_variant_table(groups)
-    (out / "results.md").write_text("\n".join(lines) + "\n")
+    (out / f"results{suffix}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
-    plot_pooled(out / f"one_vs_four_{args.task}.png", groups, args.task)
-    plot_learning_curves(out / f"learning_curve_{args.task}.png", groups, args.task)
+    plot_pooled(out / f"one_vs_four_{args.task}{suffix}.png", groups, args.task)
+    plot_learning_curves(out / f"learning_curve_{args.task}{suffix}.png", groups, args.task)
 
 
 def _eval_variant_table(groups: dict[tuple[str, int], list[dict]]) -> list[str]:
@@ -234,7 +250,8 @@ def _eval_variant_table(groups: dict[tuple[str, int], list[dict]]) -> list[str]:
     names = sorted({ev for rs in groups.values() for r in rs for ev in r.get("eval_variants", {})})
     if not names:
         return []
-    lines = ["", "Inference-time overrides of the same checkpoints (1 step, pooled over training seeds; "
+    lines = ["", "Inference-time overrides of the same checkpoints (1 step unless an override sets "
+             "`num_inference_steps`, which then wins; pooled over training seeds; "
              "each column's `lerobot-eval` overrides: "
              + "; ".join(f"{ev}: `{' '.join(EVAL_VARIANTS[ev])}`" for ev in names) + "):", "",
              "| variant | train steps | seeds | 1 step (as trained) | " + " | ".join(names) + " |",
@@ -350,6 +367,9 @@ def main() -> None:
     p.add_argument("--image-size", type=int, default=64, help="camera image side with --obs-type=pixels_agent_pos")
     p.add_argument("--seed", type=int, default=0, help="recording seed (evaluation: seed + 1,000,000)")
     p.add_argument("--train-seeds", default="0", help="comma-separated lerobot-train seeds")
+    p.add_argument("--eval-seed", type=int, default=None,
+                   help="first env seed of the evaluations (default: --seed + 1,000,000); another value confirms "
+                        "a setting chosen on the default seeds on fresh ones (results_evalseed<N>.md)")
     p.add_argument("--out", default="outputs/benchmarks/bc_study")
     p.add_argument("--list", action="store_true", help="print the variants and exit")
     p.add_argument("--report-only", action="store_true",
@@ -370,9 +390,10 @@ def main() -> None:
     unknown = [e for e in args.eval_variants if e not in EVAL_VARIANTS]
     if unknown:
         raise SystemExit(f"unknown --eval-variants {unknown}; choose from {list(EVAL_VARIANTS)}")
+    args.eval_seed = reporting.held_out_seed(args.seed) if args.eval_seed is None else args.eval_seed
     out = study_dir(args)
     if args.report_only:
-        write(out, args, json.loads((out / "results.json").read_text()))
+        write(out, args, json.loads((out / f"results{_seed_suffix(args)}.json").read_text()))
         return
     (out / "logs").mkdir(parents=True, exist_ok=True)
     data = out / "data"
@@ -385,7 +406,7 @@ def main() -> None:
             for n in names]
     with ThreadPoolExecutor(max_workers=args.parallel) as pool:
         results = list(pool.map(lambda job: run_variant(args, job[0], data, out, job[1], job[2]), jobs))
-    previous = out / "results.json"
+    previous = out / f"results{_seed_suffix(args)}.json"
     if previous.exists():  # keep the rows of earlier invocations (other variants / budgets / seeds)
         done = {(r["variant"], r["train_steps"], r.get("train_seed", 0)) for r in results}
         results = [r for r in json.loads(previous.read_text())
