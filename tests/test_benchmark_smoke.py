@@ -127,6 +127,7 @@ def test_bc_study_trains_evaluates_one_and_four_steps_on_held_out_seeds(tmp_path
     assert json.loads((tmp_path / "FetchReach-v4" / "results.json").read_text())[0]["1-step"]["seeds"] == \
         row["1-step"]["seeds"]  # the default-seed table is left as it was
     assert (tmp_path / "FetchReach-v4" / "one_vs_four_FetchReach-v4.png").is_file()
+    assert (tmp_path / "FetchReach-v4" / "inference_FetchReach-v4.png").is_file()
 
 
 def test_bc_study_refuses_an_unknown_inference_time_override(tmp_path):

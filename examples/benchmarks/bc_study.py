@@ -242,6 +242,7 @@ def write(out: Path, args, results: list[dict]) -> None:
     print("\n".join(lines))
     plot_pooled(out / f"one_vs_four_{args.task}{suffix}.png", groups, args.task)
     plot_learning_curves(out / f"learning_curve_{args.task}{suffix}.png", groups, args.task)
+    plot_eval_variants(out / f"inference_{args.task}{suffix}.png", groups, args.task)
 
 
 def _eval_variant_table(groups: dict[tuple[str, int], list[dict]]) -> list[str]:
@@ -269,6 +270,42 @@ def _eval_variant_table(groups: dict[tuple[str, int], list[dict]]) -> list[str]:
             cells.append(f"{rate:.1%} [{lo:.0%}, {hi:.0%}]")
         lines.append(f"| {name} | {steps} | {len(rs)} | " + " | ".join(cells) + " |")
     return lines
+
+
+def plot_eval_variants(path: Path, groups: dict[tuple[str, int], list[dict]], task: str) -> Path | None:
+    """Bars: pooled success of each checkpoint group as trained (1 and 4 steps) and under every
+    inference-time override all its runs were evaluated with (no such group: no file)."""
+    rows = []
+    for (name, steps), rs in groups.items():
+        have = sorted(ev for ev in EVAL_VARIANTS if all(ev in r.get("eval_variants", {}) for r in rs))
+        if have:
+            rows.append((f"{name}, {steps} steps, {len(rs)} seed(s)", rs, [1, 4, *have]))
+    if not rows:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    width = max(6.4, 0.8 * max(len(keys) for _, _, keys in rows))
+    fig, axes = plt.subplots(len(rows), 1, figsize=(width, 3.6 * len(rows)), dpi=120, squeeze=False)
+    for ax, (label, rs, keys) in zip(axes[:, 0], rows, strict=True):
+        pts = [pooled(rs, k) for k in keys]
+        err = [[r - lo for r, lo, _, _ in pts], [hi - r for r, _, hi, _ in pts]]
+        ax.bar(range(len(keys)), [p[0] for p in pts], yerr=err, capsize=3,
+               color=["tab:blue" if k in (1, 4) else "tab:orange" for k in keys])
+        ax.set_xticks(range(len(keys)))
+        ax.set_xticklabels([f"as trained\n{k} step{'s' if k > 1 else ''}" if isinstance(k, int) else k.replace("_", "\n")
+                            for k in keys], fontsize=7)
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel("success (held-out seeds)")
+        ax.set_title(f"{task}: {label}\nthe same checkpoints as trained (blue) and under inference-time "
+                     "overrides (orange), 1 step unless named; 95% CI", fontsize=9)
+        ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
 
 
 def _evaluation(row: dict, k: int | str) -> dict:
