@@ -120,7 +120,7 @@ def test_bc_study_trains_evaluates_one_and_four_steps_on_held_out_seeds(tmp_path
     # a confirmation on other held-out seeds reuses the checkpoint and writes its own table beside the first
     proc = subprocess.run([*cmd, "--eval-seed", "2000000"], env=TEST_ENV, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
-    assert "lerobot-train" not in proc.stdout  # trained once
+    assert "bin/lerobot-train " not in proc.stdout and "bin/lerobot-eval " in proc.stdout  # trained once
     (confirm,) = json.loads((tmp_path / "FetchReach-v4" / "results_evalseed2000000.json").read_text())
     assert confirm["1-step"]["seeds"]["eval_seeds"] == [2_000_000, 2_000_001]
     assert confirm["eval_variants"]["act2"]["seeds"]["eval_seeds"] == [2_000_000, 2_000_001]
