@@ -206,9 +206,9 @@ class DMPOConfig(PreTrainedConfig):
         if coeff is not None and (isinstance(coeff, bool) or not isinstance(coeff, (int, float))
                                   or not math.isfinite(coeff)):
             raise ValueError(f"`temporal_ensemble_coeff` must be a finite number or None, got {coeff!r}")
-        if self.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
+        if coeff is not None and self.n_action_steps != 1:
             raise ValueError(
-                f"`temporal_ensemble_coeff`={self.temporal_ensemble_coeff} re-plans at every step and needs "
+                f"`temporal_ensemble_coeff`={coeff} re-plans at every step and needs "
                 f"`n_action_steps`=1, got {self.n_action_steps}"
             )
         if self.vit_width % self.vit_heads:

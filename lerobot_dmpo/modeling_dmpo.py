@@ -411,11 +411,11 @@ class DMPOPolicy(PreTrainedPolicy):
 
     def _episode_noise(self, b: int) -> Tensor:
         """This episode's initial noise for ``b`` envs (``(B, horizon, A)``, or ``(K, B, horizon, A)`` with
-        best-of-K), drawn at the first chunk after ``reset`` and reused until the next one."""
+        best-of-K), drawn at the first chunk after ``reset`` (which clears it) and reused until the next one."""
         k = self.config.num_action_candidates
         shape = (b, self.config.horizon, self.model.action_dim)
         shape = (k, *shape) if k > 1 else shape
-        if self._held_noise is None or tuple(self._held_noise.shape) != shape:
+        if self._held_noise is None:
             p = next(self.inference_model.parameters())
             self._held_noise = torch.randn(shape, device=p.device, dtype=p.dtype)
         return self._held_noise

@@ -207,7 +207,7 @@ def write(out: Path, args, results: list[dict]) -> None:
         f"# BC study on {args.task}{_obs_label(args)}: {args.demos} demonstrations "
         f"(env seeds {args.seed}-{args.seed + args.demos - 1}), "
         f"batch {args.batch_size}, `lerobot-eval` over {n} held-out episodes per cell "
-        f"(env seeds {args.eval_seed}-{args.eval_seed + n - 1}), "
+        f"(env seeds {_eval_seed(args)}-{_eval_seed(args) + n - 1}), "
         "95% Wilson intervals. Train wall: elapsed time (other jobs may have shared the two cores); train CPU: "
         "user + system CPU time of the lerobot-train process (one torch thread; '-' where not recorded).", "",
         "| variant | overrides | train steps | train seed | train wall | train CPU | 1 step | 4 steps (same checkpoint) "
@@ -245,6 +245,11 @@ def write(out: Path, args, results: list[dict]) -> None:
     plot_eval_variants(out / f"inference_{args.task}{suffix}.png", groups, args.task)
 
 
+def _common_eval_variants(rows: list[dict]) -> list[str]:
+    """The inference-time overrides (``EVAL_VARIANTS`` names, sorted) every run of ``rows`` was evaluated with."""
+    return sorted(ev for ev in EVAL_VARIANTS if all(ev in r.get("eval_variants", {}) for r in rows))
+
+
 def _eval_variant_table(groups: dict[tuple[str, int], list[dict]]) -> list[str]:
     """Markdown lines: pooled one-step success of each checkpoint group under every inference-time override
     all its runs were evaluated with (none: no lines)."""
@@ -258,7 +263,7 @@ def _eval_variant_table(groups: dict[tuple[str, int], list[dict]]) -> list[str]:
              "| variant | train steps | seeds | 1 step (as trained) | " + " | ".join(names) + " |",
              "|---|---:|---:|---|" + "---|" * len(names)]
     for (name, steps), rs in groups.items():
-        have = [ev for ev in names if all(ev in r.get("eval_variants", {}) for r in rs)]
+        have = _common_eval_variants(rs)
         if not have:
             continue
         cells = []
@@ -277,7 +282,7 @@ def plot_eval_variants(path: Path, groups: dict[tuple[str, int], list[dict]], ta
     inference-time override all its runs were evaluated with (no such group: no file)."""
     rows = []
     for (name, steps), rs in groups.items():
-        have = sorted(ev for ev in EVAL_VARIANTS if all(ev in r.get("eval_variants", {}) for r in rs))
+        have = _common_eval_variants(rs)
         if have:
             rows.append((f"{name}, {steps} steps, {len(rs)} seed(s)", rs, [1, 4, *have]))
     if not rows:

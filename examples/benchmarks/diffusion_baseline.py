@@ -32,6 +32,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 import bc_study  # noqa: E402  (the same held-out evaluation as the BC study)
+import latency  # noqa: E402  (its parameter count)
 import tasks as task_bench  # noqa: E402  (the same diffusion flags and env-state dataset as tasks.py)
 
 from lerobot_dmpo import reporting  # noqa: E402
@@ -99,8 +100,7 @@ def _latency(paths: dict[str, tuple[Path, list[str]]], obs: dict, repeats: int) 
                 pol.predict_action_chunk(batch)
                 times[name].append(1e3 * (time.perf_counter() - t0))
     # the network that acts (dmpo also holds its EMA copy and the trained weights: count one of them)
-    params = {n: sum(p.numel() for p in (pol.inference_model if hasattr(pol, "inference_model") else pol)
-                     .parameters()) for n, pol in policies.items()}
+    params = {n: latency.count_params(getattr(pol, "inference_model", pol)) for n, pol in policies.items()}
     return {n: {"ms": statistics.median(t[2:]), "params": params[n]} for n, t in times.items()}
 
 
