@@ -79,8 +79,10 @@ class DMPOConfig(PreTrainedConfig):
             re-plans at every step (needs ``n_action_steps=1``) and executes ACT's temporal ensemble of
             all chunks predicted for that step, weighted ``exp(-coeff * i)`` with ``i = 0`` the oldest
             (LeRobot's ``ACTTemporalEnsembler``; ACT uses 0.01).
-        dispersive_variant: ``"none"`` or one of ``infonce_l2``, ``infonce_cosine``, ``hinge``,
-            ``covariance``.
+        dispersive_variant: ``"none"`` (the default: on the state-observation benchmark tasks the
+            term did not help at each task's best setting and cost 12 points on PickCube-v1; see the
+            README's dispersive study) or one of ``infonce_l2`` (the DMPO paper's term), ``infonce_cosine``,
+            ``hinge``, ``covariance``.
         dispersive_weight / dispersive_tau / dispersive_margin: lambda, temperature and hinge margin.
         dispersive_layer: where the features are taken: the observation embedding, or the first /
             middle / last / all residual blocks of the velocity network.
@@ -152,7 +154,7 @@ class DMPOConfig(PreTrainedConfig):
     temporal_ensemble_coeff: float | None = None
 
     # Dispersive regularisation
-    dispersive_variant: str = "infonce_l2"
+    dispersive_variant: str = "none"
     dispersive_weight: float = 0.5
     dispersive_tau: float = 0.5
     dispersive_margin: float = 1.0

@@ -151,7 +151,28 @@ def test_bc_study_pixels_records_trains_and_evaluates_from_the_camera(tmp_path):
     cfg = json.loads((study / "rec_disp_early_2" / "checkpoints" / "last" / "pretrained_model" / "config.json")
                      .read_text())
     assert cfg["input_features"]["observation.images.front"]["shape"] == [3, 32, 32]
-    assert cfg["dispersive_layer"] == "early"
+    assert cfg["dispersive_layer"] == "early" and cfg["dispersive_variant"] == "infonce_l2"
     for k in (1, 4):
         assert row[f"{k}-step"]["seeds"]["eval_seeds"] == [1_000_000, 1_000_000]  # first and last
     assert "pixels_agent_pos, 32x32 camera" in (study / "results.md").read_text()
+
+
+def test_bc_study_variant_names_pin_the_dispersive_term_and_the_recipe_off_is_the_default():
+    """A study variant names one training whatever the package defaults are: every variant but
+    ``default`` spells out the dispersive term (on until the study measured it), and the recipe with the
+    term off (``rec_no_dispersive``) sets every field it names to the package default."""
+    sys.path.insert(0, str(SCRIPT.parent))
+    import bc_study
+
+    from lerobot_dmpo.configuration_dmpo import DMPOConfig
+
+    for name, flags in bc_study.VARIANTS.items():
+        named = [f for f in flags if f.startswith("--policy.dispersive_variant=")]
+        assert len(named) == (0 if name == "default" else 1), (name, flags)
+    assert "--policy.dispersive_variant=infonce_l2" in bc_study.VARIANTS["obs2_mix_0.25"]
+    fields = DMPOConfig.__dataclass_fields__
+    off = dict(f.removeprefix("--policy.").split("=", 1) for f in bc_study.VARIANTS["rec_no_dispersive"])
+    assert off.keys() == {"dispersive_variant", "n_obs_steps", "horizon", "uniform_time_fraction"}
+    for key, value in off.items():
+        assert str(fields[key].default) == value, (key, fields[key].default, value)
+    assert bc_study._set(["--a=1", "--b=2"], "--a=3", "--c=4") == ["--b=2", "--a=3", "--c=4"]

@@ -51,7 +51,8 @@ pytestmark = pytest.mark.integration
 STEPS = 10
 B = 16  # per process; the 1-process run uses 2 * B
 SEED = 0
-DISPERSIVE_WEIGHT = 0.5  # DMPOConfig's default, with its default infonce_l2 term on the observation embedding
+# The dispersive term is on (it is off by default): the per-rank statistic it is, is what this test pins.
+DISPERSIVE_WEIGHT = 0.5  # DMPOConfig's default weight, with the infonce_l2 term on the observation embedding
 
 MEANFLOW_ABS_TOL = 5e-3
 GRAD_NORM_REL_TOL = 1e-2
@@ -96,6 +97,7 @@ sys.exit(lt.main())
 def _train_args(dataset_root: Path, out: Path, batch_size: int) -> list[str]:
     return [
         "--policy.type=dmpo", "--policy.device=cpu", "--policy.push_to_hub=false",
+        "--policy.dispersive_variant=infonce_l2", f"--policy.dispersive_weight={DISPERSIVE_WEIGHT}",
         "--dataset.repo_id=local/reach", f"--dataset.root={dataset_root}", f"--output_dir={out}",
         f"--steps={STEPS}", f"--batch_size={batch_size}", f"--save_freq={STEPS}", "--log_freq=1",
         "--num_workers=0", "--env_eval_freq=0", "--trackio.enable=false", f"--seed={SEED}",

@@ -81,10 +81,13 @@ def test_missing_input_and_wrong_action_shape_are_named():
 @pytest.mark.parametrize("inputs", [STATE, {**STATE, **CAM}], ids=["state", "state+camera"])
 @pytest.mark.parametrize("layer", ["obs_embedding", "early", "all"])
 def test_forward_backward_and_logged_losses(inputs, layer):
-    policy = DMPOPolicy(_cfg(inputs, dispersive_layer=layer))
+    policy = DMPOPolicy(_cfg(inputs, dispersive_variant="infonce_l2", dispersive_layer=layer))
     loss, logs = policy(_batch(policy.config))
     assert loss.ndim == 0 and torch.isfinite(loss)
     assert {"meanflow_loss", "dispersive_loss", "fm_loss"} <= set(logs)
+    # InfoNCE-L2 of a batch is a log-mean-exp of -distances: negative and non-zero for distinct features
+    assert logs["dispersive_loss"] < 0
+    assert loss.item() == pytest.approx(logs["meanflow_loss"] + 0.5 * logs["dispersive_loss"], rel=1e-4)
     assert all(isinstance(v, float) for v in logs.values())
     loss.backward()
     grads = [p.grad for p in policy.model.velocity.parameters()]
@@ -95,7 +98,7 @@ def test_forward_backward_and_logged_losses(inputs, layer):
 
 
 def test_dispersive_hooks_are_free_at_inference():
-    policy = DMPOPolicy(_cfg(dispersive_layer="all")).eval()
+    policy = DMPOPolicy(_cfg(dispersive_variant="infonce_l2", dispersive_layer="all")).eval()
     blocks = policy.inference_model.velocity.blocks
     policy.select_action({"observation.state": torch.rand(2, 6)})
     assert all(len(b._forward_hooks) == 0 for b in blocks)
@@ -103,7 +106,7 @@ def test_dispersive_hooks_are_free_at_inference():
 
 def test_dispersive_weight_zero_equals_variant_none():
     torch.manual_seed(0)
-    p1 = DMPOPolicy(_cfg(dispersive_weight=0.0))
+    p1 = DMPOPolicy(_cfg(dispersive_variant="infonce_l2", dispersive_weight=0.0))
     p2 = DMPOPolicy(_cfg(dispersive_variant="none"))
     p2.load_state_dict(p1.state_dict())
     batch = _batch(p1.config)

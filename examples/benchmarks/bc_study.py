@@ -24,11 +24,21 @@ from pathlib import Path
 from lerobot_dmpo import reporting
 
 # name -> lerobot-train --policy.* overrides. Every variant spells out the fields the package defaults
-# changed after this study (n_obs_steps / horizon / uniform_time_fraction), so a name means the same
-# training whatever the defaults are; "default" alone follows them.
-_ONE_FRAME_SHAPE = ["--policy.n_obs_steps=1", "--policy.horizon=8"]
+# changed after this study (n_obs_steps / horizon / uniform_time_fraction, and the dispersive term, on
+# until the study measured it), so a name means the same training whatever the defaults are; "default"
+# alone follows them.
+_DISPERSIVE_ON = ["--policy.dispersive_variant=infonce_l2"]
+_ONE_FRAME_SHAPE = [*_DISPERSIVE_ON, "--policy.n_obs_steps=1", "--policy.horizon=8"]
 _ONE_FRAME = [*_ONE_FRAME_SHAPE, "--policy.uniform_time_fraction=0"]  # the defaults before the study
-_TWO_FRAMES = ["--policy.n_obs_steps=2", "--policy.horizon=9"]
+_TWO_FRAMES = [*_DISPERSIVE_ON, "--policy.n_obs_steps=2", "--policy.horizon=9"]
+
+
+def _set(base: list[str], *flags: str) -> list[str]:
+    """``base`` with each of ``flags`` replacing the flag of the same name (appended when absent)."""
+    names = {f.split("=", 1)[0] for f in flags}
+    return [f for f in base if f.split("=", 1)[0] not in names] + list(flags)
+
+
 VARIANTS: dict[str, list[str]] = {
     "default": [],
     "logit_normal": [*_ONE_FRAME, "--policy.time_sampler=logit_normal"],
@@ -40,7 +50,7 @@ VARIANTS: dict[str, list[str]] = {
                                    "--policy.one_step_fraction=0.25"],
     "flow_ratio_0.25": [*_ONE_FRAME, "--policy.flow_ratio=0.25"],
     "adaptive_p_0": [*_ONE_FRAME, "--policy.adaptive_loss_p=0.0"],
-    "no_dispersive": [*_ONE_FRAME, "--policy.dispersive_variant=none"],
+    "no_dispersive": _set(_ONE_FRAME, "--policy.dispersive_variant=none"),
     "no_ema": [*_ONE_FRAME, "--policy.use_ema=false"],
     "horizon_16": [*_ONE_FRAME, "--policy.horizon=16", "--policy.n_action_steps=8"],
     "n_action_steps_2": [*_ONE_FRAME, "--policy.n_action_steps=2"],
@@ -49,12 +59,13 @@ VARIANTS: dict[str, list[str]] = {
     "obs2_mix_0.25": [*_TWO_FRAMES, "--policy.uniform_time_fraction=0.25"],
     "obs2_mix_0.5": [*_TWO_FRAMES, "--policy.uniform_time_fraction=0.5"],
     "obs2_act8": [*_TWO_FRAMES, "--policy.uniform_time_fraction=0", "--policy.n_action_steps=8"],
-    "obs3": ["--policy.n_obs_steps=3", "--policy.horizon=10", "--policy.uniform_time_fraction=0"],
+    "obs3": [*_DISPERSIVE_ON, "--policy.n_obs_steps=3", "--policy.horizon=10", "--policy.uniform_time_fraction=0"],
     "lr_1e-3": [*_ONE_FRAME, "--policy.optimizer_lr=1e-3"],
     "wide_512x4": [*_ONE_FRAME, "--policy.hidden_dim=512", "--policy.num_blocks=4"],
     "finite_difference": [*_ONE_FRAME, "--policy.target_method=finite_difference"],
 }
-# Ablations around the two-frame recipe (obs2_mix_0.25, the package default): one field changed each.
+# Ablations around the two-frame recipe (obs2_mix_0.25: the package default but for the dispersive term, on
+# here): one field changed each.
 # ``--batch_size`` after the study's own ``--batch-size`` overrides it (the last value lerobot-train gets wins).
 _RECIPE = VARIANTS["obs2_mix_0.25"]
 VARIANTS.update({
@@ -67,14 +78,14 @@ VARIANTS.update({
     "rec_dropout_0.1": [*_RECIPE, "--policy.dropout=0.1"],
     "rec_state_noise_0.05": [*_RECIPE, "--policy.state_noise_std=0.05"],
     "rec_state_noise_0.1": [*_RECIPE, "--policy.state_noise_std=0.1"],
-    "rec_no_dispersive": [*_RECIPE, "--policy.dispersive_variant=none"],
+    "rec_no_dispersive": _set(_RECIPE, "--policy.dispersive_variant=none"),  # the package defaults
     # the dispersive study: where the features are taken (the recipe: the observation embedding) and the loss
     "rec_disp_early": [*_RECIPE, "--policy.dispersive_layer=early"],
     "rec_disp_mid": [*_RECIPE, "--policy.dispersive_layer=mid"],
     "rec_disp_late": [*_RECIPE, "--policy.dispersive_layer=late"],
-    "rec_disp_cosine": [*_RECIPE, "--policy.dispersive_variant=infonce_cosine"],
-    "rec_disp_hinge": [*_RECIPE, "--policy.dispersive_variant=hinge"],
-    "rec_disp_covariance": [*_RECIPE, "--policy.dispersive_variant=covariance"],
+    "rec_disp_cosine": _set(_RECIPE, "--policy.dispersive_variant=infonce_cosine"),
+    "rec_disp_hinge": _set(_RECIPE, "--policy.dispersive_variant=hinge"),
+    "rec_disp_covariance": _set(_RECIPE, "--policy.dispersive_variant=covariance"),
 })
 
 

@@ -6,7 +6,7 @@ encoder, one normalisation; only ``--policy.generator`` and its options change):
 =============  ===========================================================  ===========================
 method         BC checkpoint (``lerobot-train --policy.type=dmpo ...``)     fine-tuning (``dmpo-finetune``)
 =============  ===========================================================  ===========================
-DMPO           defaults (MeanFlow + dispersive), sampled with 1 and 4 steps  ``--algo=dmpo``
+DMPO           defaults + InfoNCE-L2 dispersive, sampled with 1 and 4 steps   ``--algo=dmpo``
 flow matching  ``generator=flow_matching``, 10 Euler steps                    ``--algo=fpo`` (FPO)
 diffusion      ``generator=diffusion``, no dispersive; DDIM-10 and DDPM-100   ``--algo=dppo`` (DPPO, DDIM-10)
 D2PPO          ``generator=diffusion`` + dispersive on the early block        ``--algo=dppo``
@@ -37,11 +37,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling benchmar
 from lerobot_dmpo import reporting  # noqa: E402
 
 BC_METHODS: dict[str, list[str]] = {
-    "dmpo": [],
+    "dmpo": ["--policy.dispersive_variant=infonce_l2"],  # the paper's DMPO (the package default has it off)
     "flow": ["--policy.generator=flow_matching", "--policy.num_inference_steps=10"],
     "diffusion": ["--policy.generator=diffusion", "--policy.num_inference_steps=10",
                   "--policy.dispersive_variant=none"],
-    "d2ppo": ["--policy.generator=diffusion", "--policy.num_inference_steps=10", "--policy.dispersive_layer=early"],
+    "d2ppo": ["--policy.generator=diffusion", "--policy.num_inference_steps=10",
+              "--policy.dispersive_variant=infonce_l2", "--policy.dispersive_layer=early"],
 }
 # (label, BC method, lerobot-eval overrides, NFE)
 BC_CELLS: list[tuple[str, str, list[str], int]] = [

@@ -129,7 +129,12 @@ def main() -> None:
         p.error("--steps must be a multiple of --save-every")
     if args.report_only:
         out = Path(args.out).resolve() / args.task
-        write_report(out, args, json.loads((out / "results.json").read_text()))
+        res = json.loads((out / "results.json").read_text())
+        if args.dmpo_variant != res["args"]["dmpo_variant"]:  # the DMPO rows of another bc_study variant
+            res["dmpo"] = _dmpo_rows(Path(args.bc_study).resolve() / args.task, args.dmpo_variant)
+            res["args"]["dmpo_variant"] = args.dmpo_variant
+            (out / "results.json").write_text(json.dumps(res, indent=2, default=str))
+        write_report(out, args, res)
         return
 
     study = Path(args.bc_study).resolve() / args.task
@@ -157,9 +162,7 @@ def main() -> None:
                      ["--policy.noise_scheduler_type=DDPM", "--policy.num_inference_steps=100"])
         print(f"diffusion step {args.steps:6d}  DDPM-100 {ddpm['success_rate']:.0%}", flush=True)
 
-    study_results = study / "results.json"
-    dmpo_rows = [r for r in json.loads(study_results.read_text()) if r["variant"] == args.dmpo_variant] \
-        if study_results.exists() else []
+    dmpo_rows = _dmpo_rows(study, args.dmpo_variant) if (study / "results.json").exists() else []
     train_cpu = reporting.cpu_seconds(log)
 
     # latency side by side on one real observation (with its history) of the dataset
@@ -182,6 +185,16 @@ def main() -> None:
            "latency": lat, "dmpo": dmpo_rows, "train_flags": task_bench.train_flags("diffusion")}
     (out / "results.json").write_text(json.dumps(res, indent=2, default=str))
     write_report(out, args, res)
+
+
+def _dmpo_rows(study: Path, variant: str) -> list[dict]:
+    """The rows of one variant in a ``bc_study.py`` results.json (an error names the variants it has)."""
+    rows = json.loads((study / "results.json").read_text())
+    mine = [r for r in rows if r["variant"] == variant]
+    if not mine:
+        raise SystemExit(f"--dmpo-variant {variant!r} is not in {study / 'results.json'}; it has "
+                         f"{sorted({r['variant'] for r in rows})}")
+    return mine
 
 
 def _cell(info: dict) -> str:
@@ -219,9 +232,13 @@ def write_report(out: Path, args, res: dict) -> None:
     lines += ["", "| method | success | NFE | ms / chunk | parameters | training |", "|---|---|---:|---:|---:|---|"]
     for r in sorted(res["dmpo"], key=lambda r: (r["train_steps"], r.get("train_seed", 0))):
         cpu = f"{r['train_cpu_s'] / 60:.1f} CPU-min" if r.get("train_cpu_s") else "-"
-        for k, name in ((1, "DMPO 1 step"), (4, "DMPO 4 steps")):
-            m = lat.get(name, {})
-            lines.append(f"| {name} ({args.dmpo_variant}, seed {r.get('train_seed', 0)}) | {_cell(r[f'{k}-step'])} | "
+        cells = [(f"DMPO {k} step{'s' * (k > 1)}", k, r[f"{k}-step"]) for k in (1, 4)]
+        # the same checkpoint acting with ACT's temporal ensemble (re-plans at every env step)
+        cells += [(f"DMPO {k} step{'s' * (k > 1)}, temporal ensemble", k, r["eval_variants"][v])
+                  for k, v in ((1, "ensemble_0.01"), (4, "ensemble_0.01_4steps")) if v in r.get("eval_variants", {})]
+        for name, k, info in cells:
+            m = lat.get(name.split(",")[0], {})
+            lines.append(f"| {name} ({args.dmpo_variant}, seed {r.get('train_seed', 0)}) | {_cell(info)} | "
                          f"{k} | {m.get('ms', float('nan')):.2f} | {m.get('params', 0) / 1e6:.2f}M | "
                          f"{r['train_steps']} steps, {cpu} |")
     cpu = f"{res['train_cpu_s'] / 60:.1f} CPU-min" if res["train_cpu_s"] else "-"
@@ -232,6 +249,10 @@ def write_report(out: Path, args, res: dict) -> None:
         m = lat[name]
         lines.append(f"| {name} | {_cell(info)} | {nfe} | {m['ms']:.2f} | {m['params'] / 1e6:.2f}M | "
                      f"{args.steps} steps, {cpu} |")
+    if any("ensemble_0.01" in r.get("eval_variants", {}) for r in res["dmpo"]):
+        lines += ["", "Temporal ensemble: the same checkpoint under `lerobot-eval --policy.n_action_steps=1 "
+                  "--policy.temporal_ensemble_coeff=0.01` (one chunk per env step, so NFE and ms per env step are "
+                  "those per chunk); the other rows run one chunk per `n_action_steps` env steps."]
     (out / "results.md").write_text("\n".join(lines) + "\n")
     series = {"diffusion DDIM-10": ([c["step"] for c in res["curve"]],
                                     [c["ddim10"]["success_rate"] for c in res["curve"]])}

@@ -5,7 +5,7 @@ One command, on ManiSkill3 ``PickCube-v1`` and gymnasium-robotics ``FetchPickAnd
 (state observations), with the *same* demonstrations and the *same* training budget (steps x batch)
 for every method:
 
-1. ``dmpo``        DMPO one-step, dispersive loss on (the ``dmpo`` default config).
+1. ``dmpo``        DMPO one-step, dispersive loss on (the ``dmpo`` defaults + ``dispersive_variant=infonce_l2``).
 2. ``dmpo_nodisp`` DMPO one-step without it (``--policy.dispersive_variant=none``).
 3. ``dmpo_4step``  the checkpoint of (1) evaluated with ``--policy.num_inference_steps=4``
                    (no extra training).
@@ -103,8 +103,8 @@ def dmpo_shape() -> dict[str, int]:
 
 def train_flags(run: str) -> list[str]:
     """``lerobot-train`` policy flags of one training run (everything but data / budget / output)."""
-    if run == "dmpo":
-        return ["--policy.type=dmpo"]
+    if run == "dmpo":  # the paper's DMPO: the dispersive term on (the package default has it off)
+        return ["--policy.type=dmpo", "--policy.dispersive_variant=infonce_l2"]
     if run == "dmpo_nodisp":
         return ["--policy.type=dmpo", "--policy.dispersive_variant=none"]
     if run == "diffusion":
@@ -425,8 +425,8 @@ def write_report(args, rows: list[dict], datasets: dict, meta: dict) -> str:
         "- demonstrations:", *[f"  {x}" for x in data_lines],
         "", table, "",
         "Methods:",
-        "- **DMPO one-step + dispersive**: `lerobot-train --policy.type=dmpo` (default config: MeanFlow, "
-        f"InfoNCE-L2 dispersive loss on the observation embedding, horizon {s['horizon']}, n_action_steps "
+        "- **DMPO one-step + dispersive**: `lerobot-train --policy.type=dmpo --policy.dispersive_variant=infonce_l2` "
+        f"(the default config with the paper's InfoNCE-L2 dispersive loss on the observation embedding, horizon {s['horizon']}, n_action_steps "
         f"{s['n_action_steps']}, n_obs_steps {s['n_obs_steps']}), sampled in one network evaluation.",
         "- **DMPO one-step, no dispersive**: the same with `--policy.dispersive_variant=none`.",
         f"- **DMPO {DMPO_FEW_STEPS}-step**: *the checkpoint of DMPO one-step + dispersive, no extra training*, "
