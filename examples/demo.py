@@ -1,7 +1,7 @@
 """The main job: a small end-to-end DMPO run with local data and real components.
 
 1. ``dmpo-record``   scripted-expert demonstrations -> a LeRobotDataset on disk
-2. ``lerobot-train`` behaviour cloning of ``--policy.type=dmpo`` (MeanFlow + dispersive loss)
+2. ``lerobot-train`` behaviour cloning of ``--policy.type=dmpo`` (MeanFlow; its dispersive term is off by default)
 3. ``lerobot-eval``  success rate of the BC checkpoint in the simulator
 4. ``dmpo-finetune`` PPO fine-tuning of that checkpoint with TorchRL (Collector + GAE + DMPOLoss)
 5. ``lerobot-eval``  success rate of the fine-tuned checkpoint
