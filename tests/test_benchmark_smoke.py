@@ -176,3 +176,28 @@ def test_bc_study_variant_names_pin_the_dispersive_term_and_the_recipe_off_is_th
     for key, value in off.items():
         assert str(fields[key].default) == value, (key, fields[key].default, value)
     assert bc_study._set(["--a=1", "--b=2"], "--a=3", "--c=4") == ["--b=2", "--a=3", "--c=4"]
+
+
+def test_diffusion_baseline_report_regenerates_the_committed_table_and_refuses_an_unknown_variant(tmp_path):
+    """``diffusion_baseline.py --report-only`` rebuilds results.md from results.json alone (with the sizes of
+    the run, whatever this command's flags): the committed PickCube table comes back byte for byte; asking
+    for the DMPO rows of a variant the BC study does not have stops with the variants it has."""
+    results = SCRIPT.parent / "results"
+    script = SCRIPT.parent / "diffusion_baseline.py"
+    (tmp_path / "PickCube-v1").mkdir()
+    (tmp_path / "PickCube-v1" / "results.json").write_bytes(
+        (results / "diffusion_baseline_PickCube-v1.json").read_bytes())
+    cmd = [sys.executable, str(script), "--task", "PickCube-v1", "--report-only", "--out", str(tmp_path),
+           "--steps", "600", "--save-every", "600"]
+    proc = subprocess.run(cmd, env=TEST_ENV, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    table = (tmp_path / "PickCube-v1" / "results.md").read_text()
+    assert table == (results / "diffusion_baseline_PickCube-v1.md").read_text()
+    assert "| DMPO 1 step (rec_no_dispersive, seed 2) |" in table and "| diffusion DDPM-100 |" in table
+
+    study = tmp_path / "study" / "PickCube-v1"
+    study.mkdir(parents=True)
+    (study / "results.json").write_text(json.dumps([{"variant": "obs2_mix_0.25"}]))
+    proc = subprocess.run([*cmd, "--bc-study", str(tmp_path / "study"), "--dmpo-variant", "nope"],
+                          env=TEST_ENV, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "'nope' is not in" in proc.stderr and "['obs2_mix_0.25']" in proc.stderr

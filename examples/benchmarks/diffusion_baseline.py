@@ -119,7 +119,9 @@ def main() -> None:
                    help="also evaluate the last checkpoint with DDPM-100")
     p.add_argument("--bc-study", default="outputs/benchmarks/bc_study",
                    help="bc_study.py --out of the same task (its data/ and results.json: the DMPO rows)")
-    p.add_argument("--dmpo-variant", default="obs2_mix_0.25", help="bc_study variant shown beside diffusion")
+    p.add_argument("--dmpo-variant", default=None,
+                   help="bc_study variant shown beside diffusion (default: rec_no_dispersive, the package defaults; "
+                        "with --report-only: the variant of the results.json)")
     p.add_argument("--out", default="outputs/benchmarks/diffusion_baseline")
     p.add_argument("--latency-repeats", type=int, default=30)
     p.add_argument("--report-only", action="store_true",
@@ -130,13 +132,14 @@ def main() -> None:
     if args.report_only:
         out = Path(args.out).resolve() / args.task
         res = json.loads((out / "results.json").read_text())
-        if args.dmpo_variant != res["args"]["dmpo_variant"]:  # the DMPO rows of another bc_study variant
+        if args.dmpo_variant not in (None, res["args"]["dmpo_variant"]):  # the DMPO rows of another bc_study variant
             res["dmpo"] = _dmpo_rows(Path(args.bc_study).resolve() / args.task, args.dmpo_variant)
             res["args"]["dmpo_variant"] = args.dmpo_variant
             (out / "results.json").write_text(json.dumps(res, indent=2, default=str))
-        write_report(out, args, res)
+        write_report(out, argparse.Namespace(**res["args"]), res)  # the sizes of the run, not of this command
         return
 
+    args.dmpo_variant = args.dmpo_variant or "rec_no_dispersive"
     study = Path(args.bc_study).resolve() / args.task
     out = Path(args.out).resolve() / args.task
     (out / "logs").mkdir(parents=True, exist_ok=True)
@@ -206,7 +209,7 @@ def write_report(out: Path, args, res: dict) -> None:
     n = args.eval_episodes
     seed0 = reporting.held_out_seed(args.seed)
     lat = res["latency"]
-    lines = [f"# Diffusion baseline to its plateau on {args.task}", "",
+    lines = [f"# LeRobot diffusion ({args.steps} training steps) beside DMPO on {args.task}", "",
              f"{args.demos} demonstrations (recording env seeds {args.seed}-{args.seed + args.demos - 1}); every "
              f"success rate over {n} `lerobot-eval` episodes on held-out env seeds {seed0}-{seed0 + n - 1}, 95% "
              f"Wilson intervals; batch {args.batch_size}, one torch thread.", "",
