@@ -176,11 +176,16 @@ def main() -> None:
     obs = {k: v[None].float() for k, v in frame.items() if k.startswith("observation.")}
     lat_paths = {"diffusion DDIM-10": (final, []), "diffusion DDPM-100": (final, [("noise_scheduler_type", "DDPM"),
                                                                                 ("num_inference_steps", 100)])}
-    if dmpo_rows:  # bc_study's folder of the variant's largest budget, training seed 0
-        tag = f"{args.dmpo_variant}_{max(r['train_steps'] for r in dmpo_rows)}"
-        dckpt = study / tag / "checkpoints" / "last" / "pretrained_model"
+    # bc_study's folder (training seed 0) of the variant's largest budget still on disk: every budget is the
+    # same network, so any of them times DMPO
+    dckpts = [study / f"{args.dmpo_variant}_{steps}" / "checkpoints" / "last" / "pretrained_model"
+              for steps in sorted({r["train_steps"] for r in dmpo_rows}, reverse=True)]
+    dckpt = next((c for c in dckpts if (c / "config.json").exists()), None)
+    if dckpt is not None:
         lat_paths["DMPO 1 step"] = (dckpt, [("num_inference_steps", 1)])
         lat_paths["DMPO 4 steps"] = (dckpt, [("num_inference_steps", 4)])
+    elif dmpo_rows:
+        print(f"no {args.dmpo_variant} checkpoint left under {study}: the DMPO rows get no latency", flush=True)
     lat = _latency(lat_paths, obs, args.latency_repeats)
 
     res = {"task": args.task, "args": vars(args), "curve": curve, "loss_curve": losses, "ddpm100_final": ddpm,
