@@ -264,9 +264,17 @@ def write_report(out: Path, args, res: dict) -> None:
     (out / "results.md").write_text("\n".join(lines) + "\n")
     series = {"diffusion DDIM-10": ([c["step"] for c in res["curve"]],
                                     [c["ddim10"]["success_rate"] for c in res["curve"]])}
-    if res["dmpo"]:
-        pts = sorted((r["train_steps"], r["1-step"]["success_rate"]) for r in res["dmpo"])
-        series[f"DMPO 1 step ({args.dmpo_variant})"] = ([x for x, _ in pts], [y for _, y in pts])
+    # DMPO: the mean over training seeds at each budget (chunks, and the temporal ensemble where measured)
+    for label, pick in ((f"DMPO 1 step ({args.dmpo_variant})", lambda r: r["1-step"]),
+                        (f"DMPO 1 step, temporal ensemble ({args.dmpo_variant})",
+                         lambda r: r.get("eval_variants", {}).get("ensemble_0.01"))):
+        by_steps: dict[int, list[float]] = {}
+        for r in res["dmpo"]:
+            if pick(r) is not None:
+                by_steps.setdefault(r["train_steps"], []).append(pick(r)["success_rate"])
+        if by_steps:
+            xs = sorted(by_steps)
+            series[label] = (xs, [statistics.mean(by_steps[x]) for x in xs])
     reporting.plot_curves(out / f"diffusion_curve_{args.task}.png", series,
                           xlabel="lerobot-train steps", ylabel=f"success ({n} held-out episodes)",
                           title=f"{args.task}: LeRobot diffusion learning curve")
