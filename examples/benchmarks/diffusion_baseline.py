@@ -141,6 +141,8 @@ def main() -> None:
 
     args.dmpo_variant = args.dmpo_variant or "rec_no_dispersive"
     study = Path(args.bc_study).resolve() / args.task
+    # read (and an unknown --dmpo-variant refused) before hours of training, not after them
+    dmpo_rows = _dmpo_rows(study, args.dmpo_variant) if (study / "results.json").exists() else []
     out = Path(args.out).resolve() / args.task
     (out / "logs").mkdir(parents=True, exist_ok=True)
     data = study / "data"
@@ -165,7 +167,6 @@ def main() -> None:
                      ["--policy.noise_scheduler_type=DDPM", "--policy.num_inference_steps=100"])
         print(f"diffusion step {args.steps:6d}  DDPM-100 {ddpm['success_rate']:.0%}", flush=True)
 
-    dmpo_rows = _dmpo_rows(study, args.dmpo_variant) if (study / "results.json").exists() else []
     train_cpu = reporting.cpu_seconds(log)
 
     # latency side by side on one real observation (with its history) of the dataset
