@@ -87,6 +87,9 @@ VARIANTS.update({
     "rec_disp_hinge": _set(_RECIPE, "--policy.dispersive_variant=hinge"),
     "rec_disp_covariance": _set(_RECIPE, "--policy.dispersive_variant=covariance"),
 })
+# Around the package defaults (rec_no_dispersive): half the batch on uniform times instead of a quarter, the
+# admixture that halved the one-step error of the controlled problem, against PickCube's last 3-4 points.
+VARIANTS["defaults_mix_0.5"] = _set(VARIANTS["rec_no_dispersive"], "--policy.uniform_time_fraction=0.5")
 
 
 # name -> lerobot-eval overrides of a trained checkpoint (one MeanFlow step), for inference-time settings that
