@@ -63,7 +63,21 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    # at k = 0 or k = n one bound is exactly 0 or 1 (the float sum lands a hair inside it)
+    return (0.0 if successes == 0 else max(0.0, centre - half), 1.0 if successes == n else min(1.0, centre + half))
+
+
+def mcnemar_exact(only_b: int, only_a: int) -> float:
+    """Two-sided exact McNemar p-value of a paired comparison of two policies on the same episodes:
+    ``only_b`` episodes only policy B solved, ``only_a`` only A solved (the episodes both or neither solved
+    carry no information). Under "no difference" each discordant episode is a fair coin."""
+    if only_a < 0 or only_b < 0:
+        raise ValueError(f"discordant counts must be >= 0, got {only_b} and {only_a}")
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2**n
+    return min(1.0, 2 * tail)
 
 
 def check_held_out(dataset_root: str | os.PathLike, eval_dir: str | os.PathLike) -> dict[str, list[int]]:
@@ -107,6 +121,7 @@ def read_eval_info(eval_dir: Path) -> dict:
         "successes": k,
         "avg_sum_reward": overall.get("avg_sum_reward", float("nan")),
         "env_seeds": [e.get("seed") for e in per_ep],
+        "episode_successes": successes,  # aligned with env_seeds (paired comparisons of two evaluations)
     }
 
 

@@ -212,9 +212,41 @@ def _seed_suffix(args) -> str:
     return "" if _eval_seed(args) == reporting.held_out_seed(args.seed) else f"_evalseed{_eval_seed(args)}"
 
 
+def _backfill_episodes(out: Path, suffix: str, results: list[dict]) -> None:
+    """Give rows written before evaluations kept their per-episode successes those successes, from the
+    evaluation folders where they are still on disk (rows without them show '-' in the paired column)."""
+    for r in results:
+        for k in (1, 4):
+            ev = r[f"{k}-step"]
+            folder = out / f"eval_{_tag(r['variant'], r['train_steps'], r.get('train_seed', 0))}_k{k}{suffix}"
+            if "episode_successes" not in ev and (folder / "eval_info.json").exists():
+                fresh = reporting.read_eval_info(folder)
+                if fresh["env_seeds"] == ev["env_seeds"]:
+                    ev["episode_successes"] = fresh["episode_successes"]
+
+
+def paired(rows: list[dict]) -> tuple[int, int, float] | None:
+    """Episodes only 4 steps solved, only 1 step solved, and the exact McNemar p of the difference, pooled
+    over ``rows`` (the same checkpoint sampled both ways on the same env seeds); None when a row lacks its
+    per-episode successes."""
+    only4 = only1 = 0
+    for r in rows:
+        one, four = r["1-step"], r["4-step"]
+        if "episode_successes" not in one or "episode_successes" not in four:
+            return None
+        if one["env_seeds"] != four["env_seeds"]:
+            raise ValueError(f"{r['variant']} seed {r.get('train_seed', 0)}: the 1- and 4-step evaluations ran on "
+                             "different env seeds, so they cannot be paired")
+        for a, b in zip(one["episode_successes"], four["episode_successes"], strict=True):
+            only4 += b and not a
+            only1 += a and not b
+    return only4, only1, reporting.mcnemar_exact(only4, only1)
+
+
 def write(out: Path, args, results: list[dict]) -> None:
     results.sort(key=lambda r: (r["variant"], r["train_steps"], r.get("train_seed", 0)))
     suffix = _seed_suffix(args)
+    _backfill_episodes(out, suffix, results)
     (out / f"results{suffix}.json").write_text(json.dumps(results, indent=2, default=str))
     n = args.eval_episodes
     lines = [
@@ -236,9 +268,13 @@ def write(out: Path, args, results: list[dict]) -> None:
         lines.append(f"| {r['variant']} | {' '.join(r['overrides']) or '(defaults)'} | {r['train_steps']} | "
                      f"{r.get('train_seed', 0)} | {wall} | {cpu} | {cell[0]} | {cell[1]} | "
                      f"{100 * (four['success_rate'] - one['success_rate']):+.0f} |")
-    lines += ["", "Pooled over training seeds (all episodes of a variant and budget together):", "",
-              "| variant | train steps | seeds | episodes | 1 step | 4 steps | 4 - 1 (points) |",
-              "|---|---:|---:|---:|---|---|---:|"]
+    lines += ["", "Pooled over training seeds (all episodes of a variant and budget together). Paired: both "
+              "samplers of a checkpoint ran on the same env seeds, so the episodes only one of them solved test "
+              "whether the 4 - 1 difference is more than chance (two-sided exact McNemar test; '-': a row "
+              "without per-episode results):", "",
+              "| variant | train steps | seeds | episodes | 1 step | 4 steps | 4 - 1 (points) "
+              "| paired: only 4 / only 1 solved (exact McNemar p) |",
+              "|---|---:|---:|---:|---|---|---:|---|"]
     groups: dict[tuple[str, int], list[dict]] = {}
     for r in results:
         groups.setdefault((r["variant"], r["train_steps"]), []).append(r)
@@ -249,8 +285,10 @@ def write(out: Path, args, results: list[dict]) -> None:
             rate, lo, hi, n_ep = pooled(rs, k)
             rates.append(rate)
             cells.append(f"{rate:.1%} [{lo:.0%}, {hi:.0%}]")
+        pair = paired(rs)
+        pair_cell = "-" if pair is None else f"{pair[0]} / {pair[1]} (p = {pair[2]:.2g})"
         lines.append(f"| {name} | {steps} | {len(rs)} | {n_ep} | {cells[0]} | {cells[1]} | "
-                     f"{100 * (rates[1] - rates[0]):+.1f} |")
+                     f"{100 * (rates[1] - rates[0]):+.1f} | {pair_cell} |")
     lines += _eval_variant_table(groups)
     (out / f"results{suffix}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
