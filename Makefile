@@ -12,7 +12,7 @@ export WANDB_MODE ?= disabled
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-finetune bench-one-step bench-bc bench-compare bench-dispersive bench-faults bench-long bench-scale bench-qlearn clean
+.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-vit-stem bench-finetune bench-one-step bench-bc bench-compare bench-dispersive bench-faults bench-long bench-scale bench-qlearn clean
 
 install: $(STAMP)
 
@@ -43,6 +43,9 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/python examples/benchmarks/latency.py --out outputs/benchmarks/latency
+
+bench-vit-stem: $(STAMP)
+	$(VENV)/bin/python examples/benchmarks/vit_stem_cost.py --out outputs/benchmarks/vit_stem_cost
 
 bench-tasks: $(STAMP)
 	$(VENV)/bin/python examples/benchmarks/tasks.py

@@ -11,6 +11,7 @@ from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 from .generative.diffusion import BETA_SCHEDULES, DIFFUSION_SAMPLERS, DiffusionSchedule
 from .generative.dispersive import DISPERSIVE_VARIANTS
 from .generative.meanflow import TARGET_METHODS, TIME_SAMPLERS, MeanFlowLossConfig
+from .nn.encoders import VIT_STEMS
 
 DISPERSIVE_LAYERS = ("obs_embedding", "early", "mid", "late", "all")
 GENERATORS = ("meanflow", "flow_matching", "diffusion")
@@ -55,6 +56,10 @@ class DMPOConfig(PreTrainedConfig):
         dropout: dropout inside the residual blocks.
         vit_patch_size / vit_width / vit_depth / vit_heads: the small ViT image encoder (a conv stem
             makes ``vit_patch_size``-pixel patches; sides that are not multiples of it are padded).
+        vit_stem: how the ViT makes its patch tokens: ``"conv"`` (a full-resolution 3x3 convolution,
+            then the patch convolution), ``"strided"`` (the 3x3 one at stride 2) or ``"patchify"`` (one
+            linear patch embedding); the last two train a 64x64 camera many times cheaper on a CPU
+            (``examples/benchmarks/vit_stem_cost.py``), their success is not measured yet.
         image_embed_dim: per-camera output size of the ViT.
         random_shift_pad: pixels of random-shift augmentation on images during training (0: off).
         state_noise_std: std of Gaussian noise added to the (normalised, so in units of half the
@@ -130,6 +135,7 @@ class DMPOConfig(PreTrainedConfig):
     vit_width: int = 128
     vit_depth: int = 1
     vit_heads: int = 4
+    vit_stem: str = "conv"
     image_embed_dim: int = 128
     random_shift_pad: int = 4
     state_noise_std: float = 0.0
@@ -193,6 +199,7 @@ class DMPOConfig(PreTrainedConfig):
         _check_choice("target_method", self.target_method, TARGET_METHODS)
         _check_choice("dispersive_variant", self.dispersive_variant, ("none", *DISPERSIVE_VARIANTS))
         _check_choice("dispersive_layer", self.dispersive_layer, DISPERSIVE_LAYERS)
+        _check_choice("vit_stem", self.vit_stem, VIT_STEMS)
         for name in ("n_obs_steps", "horizon", "n_action_steps", "hidden_dim", "num_blocks", "time_embed_dim",
                      "state_embed_dim", "vit_patch_size", "vit_width", "vit_depth", "vit_heads",
                      "image_embed_dim", "num_inference_steps", "diffusion_train_steps"):
@@ -213,6 +220,8 @@ class DMPOConfig(PreTrainedConfig):
                 f"`temporal_ensemble_coeff`={coeff} re-plans at every step and needs "
                 f"`n_action_steps`=1, got {self.n_action_steps}"
             )
+        if self.vit_stem == "strided" and self.vit_patch_size % 2:
+            raise ValueError(f"`vit_stem`='strided' needs an even `vit_patch_size`, got {self.vit_patch_size}")
         if self.vit_width % self.vit_heads:
             raise ValueError(f"`vit_width`={self.vit_width} must be divisible by `vit_heads`={self.vit_heads}")
         if not isinstance(self.frozen_chain_steps, int) or not 0 <= self.frozen_chain_steps < self.num_inference_steps:

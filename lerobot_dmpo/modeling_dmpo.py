@@ -56,7 +56,7 @@ class DMPOModel(nn.Module):
             image_embed_dim=config.image_embed_dim,
             vit_kwargs={
                 "patch_size": config.vit_patch_size, "width": config.vit_width,
-                "depth": config.vit_depth, "heads": config.vit_heads,
+                "depth": config.vit_depth, "heads": config.vit_heads, "stem": config.vit_stem,
             },
             random_shift_pad=config.random_shift_pad,
         )

@@ -201,3 +201,20 @@ def test_diffusion_baseline_report_regenerates_the_committed_table_and_refuses_a
     proc = subprocess.run([*cmd, "--bc-study", str(tmp_path / "study"), "--dmpo-variant", "nope"],
                           env=TEST_ENV, capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0 and "'nope' is not in" in proc.stderr and "['obs2_mix_0.25']" in proc.stderr
+
+
+def test_vit_stem_cost_times_every_stem_side_by_side(tmp_path):
+    out = tmp_path / "vit_stem_cost"
+    cmd = [sys.executable, str(SCRIPT.parent / "vit_stem_cost.py"), "--quick", "--out", str(out)]
+    proc = subprocess.run(cmd, env=TEST_ENV, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    rows = {r["stem"]: r for r in json.loads(out.with_name("vit_stem_cost.json").read_text())["rows"]}
+    assert list(rows) == ["conv", "strided", "patchify"]
+    for r in rows.values():
+        assert r["train"]["n"] == 2 and r["chunk"]["n"] == 4
+        assert all(math.isfinite(x) and x > 0 for x in (r["train"]["median_ms"], r["chunk"]["median_ms"],
+                                                          r["train_speedup_vs_conv"], r["chunk_speedup_vs_conv"]))
+    assert rows["conv"]["train_speedup_vs_conv"] == 1.0
+    # the cheaper stems are smaller: the conv stem's patch convolution has width/2 input channels
+    assert rows["conv"]["params"]["stem"] > rows["strided"]["params"]["stem"] > rows["patchify"]["params"]["stem"]
+    assert "| `patchify` |" in out.with_name("vit_stem_cost.md").read_text()

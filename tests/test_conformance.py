@@ -53,6 +53,33 @@ def test_common_image_sizes_work_with_the_default_config(size):
     assert policy.select_action(obs).shape == (1, 2)
 
 
+@pytest.mark.parametrize("stem", ["strided", "patchify"])
+@pytest.mark.parametrize("size", [84, 96, 64])
+def test_every_vit_stem_makes_the_same_patch_grid_and_trains(stem, size):
+    torch.manual_seed(0)
+    cfg = DMPOConfig(input_features={**STATE, **_camera(size)}, output_features=dict(ACT), device="cpu",
+                     vit_stem=stem, hidden_dim=32, num_blocks=1)
+    policy = DMPOPolicy(cfg)
+    vit = policy.model.encoder.image_encoders["observation__images__top"]
+    images = torch.rand(3, 3, size, size)
+    grid = -(-size // cfg.vit_patch_size)
+    padded = torch.nn.functional.pad(images, (0, vit.pad_w, 0, vit.pad_h), mode="replicate")
+    assert vit.stem(padded).shape == (3, cfg.vit_width, grid, grid)  # the default stem's token grid
+    loss, _ = policy(_batch(cfg))
+    loss.backward()
+    assert torch.isfinite(loss)
+    stem_grads = [p.grad for p in vit.stem.parameters()]
+    assert stem_grads and all(g is not None and g.abs().sum() > 0 for g in stem_grads)
+
+
+def test_vit_stem_refuses_an_unknown_kind_and_an_odd_patch_for_strided():
+    with pytest.raises(ValueError, match="vit_stem"):
+        DMPOConfig(input_features=dict(STATE), output_features=dict(ACT), device="cpu", vit_stem="resnet")
+    with pytest.raises(ValueError, match="`vit_stem`='strided' needs an even `vit_patch_size`"):
+        DMPOConfig(input_features=dict(STATE), output_features=dict(ACT), device="cpu", vit_stem="strided",
+                   vit_patch_size=7)
+
+
 def _clone(batch: dict) -> dict:
     return {k: v.clone() for k, v in batch.items()}
 
@@ -82,6 +109,8 @@ VARIANTS = {
     "no_ema": {"use_ema": False},
     "obs_history_2": {"n_obs_steps": 2, "horizon": 10},
     "camera_84": {"inputs": {**STATE, **_camera(84)}},
+    "camera_84_patchify": {"inputs": {**STATE, **_camera(84)}, "vit_stem": "patchify"},
+    "camera_64_strided": {"inputs": {**STATE, **_camera(64)}, "vit_stem": "strided"},
     "one_step_fraction_fd_dropout": {"one_step_fraction": 0.25, "target_method": "finite_difference",
                                      "dropout": 0.1},
     "critics_best_of_3": {"num_critics": 2, "critic_hidden_dims": [16], "num_action_candidates": 3},

@@ -43,11 +43,37 @@ def random_shift(images: Tensor, pad: int, generator: torch.Generator | None = N
     return padded.permute(0, 2, 3, 1)[batch, rows, cols].permute(0, 3, 1, 2).contiguous()  # (N, C, H, W)
 
 
+VIT_STEMS = ("conv", "strided", "patchify")
+
+
+def patch_stem(kind: str, channels: int, width: int, patch_size: int) -> nn.Module:
+    """``(N, C, H, W) -> (N, width, H / p, W / p)`` patch tokens (``p = patch_size``; H, W multiples of p).
+
+    ``conv``: a 3x3 convolution of ``width / 2`` channels at full resolution, then a p x p stride-p
+    convolution (the default; at 64 x 64 it is ~95% of the encoder's training cost on a CPU).
+    ``strided``: the 3x3 convolution at stride 2 (``width / 4`` channels), then a (p/2) x (p/2) stride-p/2
+    one (p even). ``patchify``: ViT's linear patch embedding, one p x p stride-p convolution.
+    """
+    if kind == "conv":
+        return nn.Sequential(nn.Conv2d(channels, width // 2, kernel_size=3, stride=1, padding=1), nn.GELU(),
+                             nn.Conv2d(width // 2, width, kernel_size=patch_size, stride=patch_size))
+    if kind == "strided":
+        if patch_size % 2:
+            raise ValueError(f"vit_stem='strided' needs an even vit_patch_size, got {patch_size}")
+        half = patch_size // 2
+        return nn.Sequential(nn.Conv2d(channels, max(width // 4, 1), kernel_size=3, stride=2, padding=1), nn.GELU(),
+                             nn.Conv2d(max(width // 4, 1), width, kernel_size=half, stride=half))
+    if kind == "patchify":
+        return nn.Conv2d(channels, width, kernel_size=patch_size, stride=patch_size)
+    raise ValueError(f"vit_stem must be one of {VIT_STEMS}, got {kind!r}")
+
+
 class SmallViT(nn.Module):
     """A compact ViT for low-resolution robot cameras.
 
-    A two-layer conv stem turns ``(N, 3, H, W)`` into ``ceil(H/p) * ceil(W/p)`` patch tokens of width
-    ``width`` (``p = patch_size``), learned position embeddings are added, ``depth`` pre-norm
+    A stem (:func:`patch_stem`, two convolutions by default) turns ``(N, 3, H, W)`` into
+    ``ceil(H/p) * ceil(W/p)`` patch tokens of width ``width`` (``p = patch_size``), learned position
+    embeddings are added, ``depth`` pre-norm
     transformer layers mix them, and the tokens are mean-pooled and projected to ``out_dim``.
     A side that is not a multiple of ``p`` is replicate-padded on the bottom / right to the next
     multiple (84 -> 88 with ``p = 8``: an 11 x 11 grid), so every common camera size works as it is
@@ -62,6 +88,7 @@ class SmallViT(nn.Module):
         depth: int = 1,
         heads: int = 4,
         out_dim: int = 128,
+        stem: str = "conv",
     ):
         super().__init__()
         c, h, w = image_shape
@@ -69,11 +96,7 @@ class SmallViT(nn.Module):
             raise ValueError(f"image size {h}x{w} is smaller than one patch (patch_size={patch_size})")
         self.pad_h, self.pad_w = -h % patch_size, -w % patch_size
         self.num_patches = ((h + self.pad_h) // patch_size) * ((w + self.pad_w) // patch_size)
-        self.stem = nn.Sequential(
-            nn.Conv2d(c, width // 2, kernel_size=3, stride=1, padding=1),
-            nn.GELU(),
-            nn.Conv2d(width // 2, width, kernel_size=patch_size, stride=patch_size),
-        )
+        self.stem = patch_stem(stem, c, width, patch_size)
         self.pos_embed = nn.Parameter(torch.randn(1, self.num_patches, width) * 0.02)
         layer = nn.TransformerEncoderLayer(
             d_model=width, nhead=heads, dim_feedforward=2 * width, dropout=0.0, activation="gelu",
