@@ -11,7 +11,7 @@ from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 from .generative.diffusion import BETA_SCHEDULES, DIFFUSION_SAMPLERS, DiffusionSchedule
 from .generative.dispersive import DISPERSIVE_VARIANTS
 from .generative.meanflow import TARGET_METHODS, TIME_SAMPLERS, MeanFlowLossConfig
-from .nn.encoders import VIT_STEMS
+from .nn.encoders import VIT_STEMS, check_stem_patch_size
 
 DISPERSIVE_LAYERS = ("obs_embedding", "early", "mid", "late", "all")
 GENERATORS = ("meanflow", "flow_matching", "diffusion")
@@ -220,8 +220,7 @@ class DMPOConfig(PreTrainedConfig):
                 f"`temporal_ensemble_coeff`={coeff} re-plans at every step and needs "
                 f"`n_action_steps`=1, got {self.n_action_steps}"
             )
-        if self.vit_stem == "strided" and self.vit_patch_size % 2:
-            raise ValueError(f"`vit_stem`='strided' needs an even `vit_patch_size`, got {self.vit_patch_size}")
+        check_stem_patch_size(self.vit_stem, self.vit_patch_size)
         if self.vit_width % self.vit_heads:
             raise ValueError(f"`vit_width`={self.vit_width} must be divisible by `vit_heads`={self.vit_heads}")
         if not isinstance(self.frozen_chain_steps, int) or not 0 <= self.frozen_chain_steps < self.num_inference_steps:

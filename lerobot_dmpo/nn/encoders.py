@@ -46,6 +46,12 @@ def random_shift(images: Tensor, pad: int, generator: torch.Generator | None = N
 VIT_STEMS = ("conv", "strided", "patchify")
 
 
+def check_stem_patch_size(kind: str, patch_size: int) -> None:
+    """Refuse a patch size the stem cannot make (``strided`` halves it twice: it must be even)."""
+    if kind == "strided" and patch_size % 2:
+        raise ValueError(f"`vit_stem`='strided' needs an even `vit_patch_size`, got {patch_size}")
+
+
 def patch_stem(kind: str, channels: int, width: int, patch_size: int) -> nn.Module:
     """``(N, C, H, W) -> (N, width, H / p, W / p)`` patch tokens (``p = patch_size``; H, W multiples of p).
 
@@ -58,11 +64,10 @@ def patch_stem(kind: str, channels: int, width: int, patch_size: int) -> nn.Modu
         return nn.Sequential(nn.Conv2d(channels, width // 2, kernel_size=3, stride=1, padding=1), nn.GELU(),
                              nn.Conv2d(width // 2, width, kernel_size=patch_size, stride=patch_size))
     if kind == "strided":
-        if patch_size % 2:
-            raise ValueError(f"vit_stem='strided' needs an even vit_patch_size, got {patch_size}")
-        half = patch_size // 2
-        return nn.Sequential(nn.Conv2d(channels, max(width // 4, 1), kernel_size=3, stride=2, padding=1), nn.GELU(),
-                             nn.Conv2d(max(width // 4, 1), width, kernel_size=half, stride=half))
+        check_stem_patch_size(kind, patch_size)
+        half, mid = patch_size // 2, max(width // 4, 1)
+        return nn.Sequential(nn.Conv2d(channels, mid, kernel_size=3, stride=2, padding=1), nn.GELU(),
+                             nn.Conv2d(mid, width, kernel_size=half, stride=half))
     if kind == "patchify":
         return nn.Conv2d(channels, width, kernel_size=patch_size, stride=patch_size)
     raise ValueError(f"vit_stem must be one of {VIT_STEMS}, got {kind!r}")
