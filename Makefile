@@ -88,8 +88,8 @@ bench-bc: $(STAMP)
 
 ## The dispersive study: PickCube-v1 from its camera (64x64 + state), 20 and 100 demos, 3 training seeds,
 ## the dispersive loss on each layer and off (pixel evaluation is slow on CPU: many CPU-hours).
-DISPERSIVE_VARIANTS ?= obs2_mix_0.25,rec_no_dispersive,rec_disp_early,rec_disp_mid,rec_disp_late
-DISPERSIVE_ARGS ?= --train-seeds 0,1,2 --eval-episodes 50
+DISPERSIVE_VARIANTS ?= strided_no_dispersive,strided_dispersive,strided_disp_early,strided_disp_mid,strided_disp_late
+DISPERSIVE_ARGS ?= --steps 2000 --train-seeds 0,1,2 --eval-episodes 50
 bench-dispersive: $(STAMP)
 	for n in 20 100; do \
 	  $(VENV)/bin/python examples/benchmarks/bc_study.py --task PickCube-v1 --obs-type pixels_agent_pos --demos $$n \

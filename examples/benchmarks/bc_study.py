@@ -90,11 +90,15 @@ VARIANTS.update({
 # Around the package defaults (rec_no_dispersive): half the batch on uniform times instead of a quarter, the
 # admixture that halved the one-step error of the controlled problem, against PickCube's last 3-4 points.
 VARIANTS["defaults_mix_0.5"] = _set(VARIANTS["rec_no_dispersive"], "--policy.uniform_time_fraction=0.5")
-# The pixel dispersive study (--obs-type pixels_agent_pos) with the ViT's strided stem, which trains ~7x faster
-# on this CPU than the default convolution stem: the defaults against the same with the recipe's dispersive term.
+# The pixel dispersive study (--obs-type pixels_agent_pos, `make bench-dispersive`) with the ViT's strided stem,
+# whose training step is ~7x cheaper on this CPU than the default convolution stem's: the defaults
+# (strided_no_dispersive), the recipe's term on the observation embedding (strided_dispersive), and every other
+# layer / loss of the state study's dispersive rows, each with the strided stem.
 _STRIDED = "--policy.vit_stem=strided"
 VARIANTS["strided_no_dispersive"] = [*VARIANTS["rec_no_dispersive"], _STRIDED]
 VARIANTS["strided_dispersive"] = [*_RECIPE, _STRIDED]
+for _name in ("early", "mid", "late", "cosine", "hinge", "covariance"):
+    VARIANTS[f"strided_disp_{_name}"] = [*VARIANTS[f"rec_disp_{_name}"], _STRIDED]
 
 
 # name -> lerobot-eval overrides of a trained checkpoint (one MeanFlow step), for inference-time settings that
