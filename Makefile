@@ -87,7 +87,8 @@ bench-bc: $(STAMP)
 	$(VENV)/bin/python examples/benchmarks/bc_study.py --task FetchPickAndPlace-v4 --variants $(BC_VARIANTS) --train-seeds 0,1
 
 ## The dispersive study: PickCube-v1 from its camera (64x64 + state), 20 and 100 demos, 3 training seeds,
-## the dispersive loss on each layer and off (pixel evaluation is slow on CPU: many CPU-hours).
+## the dispersive loss on each layer and off, the ViT's strided stem, 2,000 steps (about 20 CPU-minutes of
+## training and 7 of evaluation per run here: 30 runs, many CPU-hours).
 DISPERSIVE_VARIANTS ?= strided_no_dispersive,strided_dispersive,strided_disp_early,strided_disp_mid,strided_disp_late
 DISPERSIVE_ARGS ?= --steps 2000 --train-seeds 0,1,2 --eval-episodes 50
 bench-dispersive: $(STAMP)
