@@ -12,7 +12,7 @@ export WANDB_MODE ?= disabled
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-vit-stem bench-finetune bench-one-step bench-bc bench-compare bench-dispersive bench-faults bench-long bench-scale bench-qlearn clean
+.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-vit-stem bench-finetune bench-one-step bench-bc bench-compare bench-dispersive bench-diffusion bench-faults bench-long bench-scale bench-qlearn clean
 
 install: $(STAMP)
 
@@ -96,6 +96,22 @@ bench-dispersive: $(STAMP)
 	  $(VENV)/bin/python examples/benchmarks/bc_study.py --task PickCube-v1 --obs-type pixels_agent_pos --demos $$n \
 	    --variants $(DISPERSIVE_VARIANTS) $(DISPERSIVE_ARGS) || exit 1; \
 	done
+
+## LeRobot's diffusion beside DMPO, its Adam lr tuned: one 9,000-step run per lr on FetchPickAndPlace-v4, two
+## at a time (about 1.5 hours per pair here, evaluation included), then the sweep's table and plots.
+DIFFUSION_TASK ?= FetchPickAndPlace-v4
+DIFFUSION_LRS ?= 0.0001 0.0003 0.001
+DIFFUSION_ARGS ?= --steps 9000 --save-every 3000
+bench-diffusion: $(STAMP)
+	set -e; lrs=($(DIFFUSION_LRS)); for ((i = 0; i < $${#lrs[@]}; i += 2)); do \
+	  for lr in "$${lrs[@]:i:2}"; do \
+	    $(VENV)/bin/python examples/benchmarks/diffusion_baseline.py --task $(DIFFUSION_TASK) --lr $$lr \
+	      $(DIFFUSION_ARGS) --out outputs/benchmarks/diffusion_lr$$lr & \
+	  done; \
+	  for job in $$(jobs -p); do wait $$job; done; \
+	done; \
+	$(VENV)/bin/python examples/benchmarks/diffusion_baseline.py --task $(DIFFUSION_TASK) --out \
+	  outputs/benchmarks/diffusion_lr_sweep --lr-sweep $(foreach lr,$(DIFFUSION_LRS),outputs/benchmarks/diffusion_lr$(lr))
 
 clean:
 	rm -rf $(VENV) outputs

@@ -214,6 +214,55 @@ def test_diffusion_baseline_report_regenerates_the_committed_table_and_refuses_a
     assert proc.returncode != 0 and "'nope' is not in" in proc.stderr and "['obs2_mix_0.25']" in proc.stderr
 
 
+def test_diffusion_lr_sweep_compares_runs_that_differ_in_lr_only_and_its_committed_report_regenerates(tmp_path):
+    """``--lr-sweep`` gathers finished runs (one ``--out`` each) into one table: the committed Fetch sweep's
+    report comes back byte for byte from its JSON; the best final DDIM-10 rows (ties too) are in bold; runs that
+    differ in anything but the lr (here the step count) or share an lr are refused with the field named."""
+    results = SCRIPT.parent / "results"
+    script = SCRIPT.parent / "diffusion_baseline.py"
+    task = "FetchPickAndPlace-v4"
+    sweep = json.loads((results / f"diffusion_lr_sweep_{task}.json").read_text())
+    (tmp_path / "sweep" / task).mkdir(parents=True)
+    (tmp_path / "sweep" / task / "lr_sweep.json").write_text(json.dumps(sweep))
+    base = [sys.executable, str(script), "--task", task]
+    proc = subprocess.run([*base, "--lr-sweep", "--report-only", "--out", str(tmp_path / "sweep")], env=TEST_ENV,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    table = (tmp_path / "sweep" / task / "lr_sweep.md").read_text()
+    assert table == (results / f"diffusion_lr_sweep_{task}.md").read_text()
+    assert (tmp_path / "sweep" / task / f"diffusion_lr_sweep_{task}.png").stat().st_size > 0
+    lrs = [r["lr"] for r in sweep["runs"]]
+    assert len(lrs) >= 3 and lrs == sorted(lrs) and 1e-4 in lrs
+    top = max(r["curve"][-1]["ddim10"]["success_rate"] for r in sweep["runs"])
+    best = [f"| {r['lr']:g} | {sweep['args']['steps']} |" for r in sweep["runs"]
+            if r["curve"][-1]["ddim10"]["success_rate"] == top]
+    bold = [line for line in table.splitlines() if "**" in line]
+    assert len(bold) == len(best) >= 1
+    assert [line[:len(b)] for line, b in zip(bold, best, strict=True)] == best
+
+    # two runs of the sweep written back as results.json files, one with another step count
+    sys.path.insert(0, str(SCRIPT.parent))
+    import diffusion_baseline
+
+    outs = []
+    for i, r in enumerate(sweep["runs"][:2]):
+        res = {**r, "args": {**sweep["args"], "lr": r["lr"]}, "train_flags": sweep["train_flags"]}
+        if i:
+            res["args"]["steps"] = 600
+        (tmp_path / f"run{i}" / task).mkdir(parents=True)
+        (tmp_path / f"run{i}" / task / "results.json").write_text(json.dumps(res))
+        outs.append(tmp_path / f"run{i}")
+    with pytest.raises(SystemExit, match=r"the runs differ in steps \(\[600, 9000\]\)"):
+        diffusion_baseline.collect_lr_sweep(task, outs)
+    with pytest.raises(SystemExit, match="two runs have the same lr"):
+        diffusion_baseline.collect_lr_sweep(task, [outs[0], outs[0]])
+    with pytest.raises(SystemExit, match="at least two runs"):
+        diffusion_baseline.collect_lr_sweep(task, outs[:1])
+    (tmp_path / "run1" / task / "results.json").unlink()
+    with pytest.raises(SystemExit, match=f"run1/{task}/results.json does not exist"):
+        diffusion_baseline.collect_lr_sweep(task, outs)
+
+
 def test_vit_stem_cost_times_every_stem_side_by_side(tmp_path):
     out = tmp_path / "vit_stem_cost"
     cmd = [sys.executable, str(SCRIPT.parent / "vit_stem_cost.py"), "--quick", "--out", str(out)]

@@ -301,9 +301,11 @@ def write(out: Path, args, results: list[dict]) -> None:
     lines += _eval_variant_table(groups)
     (out / f"results{suffix}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
-    plot_pooled(out / f"one_vs_four_{args.task}{suffix}.png", groups, args.task)
-    plot_learning_curves(out / f"learning_curve_{args.task}{suffix}.png", groups, args.task)
-    plot_eval_variants(out / f"inference_{args.task}{suffix}.png", groups, args.task)
+    # plot titles name the observations too (the file names carry them in the study folder's name)
+    title = args.task if args.obs_type == "state" else f"{args.task}, {args.image_size}x{args.image_size} camera"
+    plot_pooled(out / f"one_vs_four_{args.task}{suffix}.png", groups, title)
+    plot_learning_curves(out / f"learning_curve_{args.task}{suffix}.png", groups, title)
+    plot_eval_variants(out / f"inference_{args.task}{suffix}.png", groups, title)
 
 
 def _common_eval_variants(rows: list[dict]) -> list[str]:
@@ -445,7 +447,7 @@ def plot_pooled(path: Path, groups: dict[tuple[str, int], list[dict]], task: str
                        fontsize=7)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (held-out seeds)")
-    ax.set_title(f"{task}: 1 vs 4 MeanFlow steps of the same checkpoint (95% CI)", fontsize=10)
+    ax.set_title(f"{task}\n1 vs 4 MeanFlow steps of the same checkpoint (95% CI)", fontsize=10)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -17,6 +17,15 @@ The state-only dataset reaches LeRobot's diffusion as in ``tasks.py`` (``observa
 and diffusion loaded in this process and timed interleaved. Writes ``results.json``, ``results.md``,
 ``diffusion_curve_<task>.png`` (success) and ``diffusion_loss_<task>.png`` (training loss) under
 ``--out/<task>``.
+
+The lr is tuned by runs that differ in ``--lr`` only (each with its own ``--out``; two at a time on two
+cores), compared afterwards without running anything:
+
+    .venv/bin/python examples/benchmarks/diffusion_baseline.py --task FetchPickAndPlace-v4 --steps 9000 \\
+        --lr 3e-4 --out outputs/benchmarks/diffusion_lr3e-4
+    .venv/bin/python examples/benchmarks/diffusion_baseline.py --task FetchPickAndPlace-v4 --lr-sweep \\
+        outputs/benchmarks/diffusion_baseline outputs/benchmarks/diffusion_lr3e-4 outputs/benchmarks/diffusion_lr1e-3 \\
+        --out outputs/benchmarks/diffusion_lr_sweep
 """
 
 from __future__ import annotations
@@ -117,6 +126,9 @@ def main() -> None:
     p.add_argument("--train-seed", type=int, default=0)
     p.add_argument("--ddpm-final", action=argparse.BooleanOptionalAction, default=True,
                    help="also evaluate the last checkpoint with DDPM-100")
+    p.add_argument("--eval-action-steps", default="",
+                   help="also evaluate the last checkpoint (DDIM-10) executing K actions of each chunk instead of "
+                        "8, for each K of this comma-separated list (1: re-plan at every env step)")
     p.add_argument("--bc-study", default="outputs/benchmarks/bc_study",
                    help="bc_study.py --out of the same task (its data/ and results.json: the DMPO rows)")
     p.add_argument("--dmpo-variant", default=None,
@@ -125,10 +137,33 @@ def main() -> None:
     p.add_argument("--out", default="outputs/benchmarks/diffusion_baseline")
     p.add_argument("--latency-repeats", type=int, default=30)
     p.add_argument("--report-only", action="store_true",
-                   help="rewrite results.md and the plots from the results.json in --out, run nothing")
+                   help="rewrite results.md and the plots from the results.json in --out, run nothing (with "
+                        "--lr-sweep and no folders: the sweep's report from its lr_sweep.json)")
+    p.add_argument("--lr-sweep", nargs="*", default=None, metavar="OUT",
+                   help="run nothing: compare finished runs of different --lr (each folder is one run's --out) "
+                        "in --out/<task>/lr_sweep.{json,md} and diffusion_lr_sweep_<task>.png")
     args = p.parse_args()
     if args.save_every < 1 or args.steps % args.save_every:
         p.error("--steps must be a multiple of --save-every")
+    try:
+        args.eval_action_steps = [int(k) for k in args.eval_action_steps.split(",") if k.strip()]
+    except ValueError:
+        p.error(f"--eval-action-steps takes comma-separated integers, got {args.eval_action_steps!r}")
+    # LeRobot's diffusion executes at most horizon - n_obs_steps + 1 = 16 - 2 + 1 actions of a chunk
+    if any(not 1 <= k <= 15 for k in args.eval_action_steps):
+        p.error(f"--eval-action-steps must lie in 1..15 (horizon 16, 2 observation frames), got {args.eval_action_steps}")
+    if args.lr_sweep is not None:
+        out = Path(args.out).resolve() / args.task
+        if args.lr_sweep:
+            sweep = collect_lr_sweep(args.task, [Path(o).resolve() for o in args.lr_sweep])
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "lr_sweep.json").write_text(json.dumps(sweep, indent=2, default=str))
+        elif not args.report_only:
+            p.error("--lr-sweep needs the --out folders of the runs to compare (or --report-only)")
+        else:
+            sweep = json.loads((out / "lr_sweep.json").read_text())
+        write_lr_sweep_report(out, sweep)
+        return
     if args.report_only:
         out = Path(args.out).resolve() / args.task
         res = json.loads((out / "results.json").read_text())
@@ -167,6 +202,14 @@ def main() -> None:
                      ["--policy.noise_scheduler_type=DDPM", "--policy.num_inference_steps=100"])
         print(f"diffusion step {args.steps:6d}  DDPM-100 {ddpm['success_rate']:.0%}", flush=True)
 
+    # the same checkpoint re-planning more often: how much of the gap is open-loop execution of 8 actions
+    action_steps = {}
+    for k in args.eval_action_steps:
+        action_steps[str(k)] = _eval(args, final, out / f"eval_{run.name}_{args.steps}_ddim10_act{k}", data,
+                                     [f"--policy.n_action_steps={k}"])
+        print(f"diffusion step {args.steps:6d}  DDIM-10, {k} actions per chunk "
+              f"{action_steps[str(k)]['success_rate']:.0%}", flush=True)
+
     train_cpu = reporting.cpu_seconds(log)
 
     # latency side by side on one real observation (with its history) of the dataset
@@ -190,7 +233,7 @@ def main() -> None:
     lat = _latency(lat_paths, obs, args.latency_repeats)
 
     res = {"task": args.task, "args": vars(args), "curve": curve, "loss_curve": losses, "ddpm100_final": ddpm,
-           "train_cpu_s": train_cpu,
+           "action_steps": action_steps, "train_cpu_s": train_cpu,
            "latency": lat, "dmpo": dmpo_rows, "train_flags": task_bench.train_flags("diffusion")}
     (out / "results.json").write_text(json.dumps(res, indent=2, default=str))
     write_report(out, args, res)
@@ -204,6 +247,81 @@ def _dmpo_rows(study: Path, variant: str) -> list[dict]:
         raise SystemExit(f"--dmpo-variant {variant!r} is not in {study / 'results.json'}; it has "
                          f"{sorted({r['variant'] for r in rows})}")
     return mine
+
+
+# what runs must share to be compared by their lr alone
+SWEEP_SIZES = ("steps", "save_every", "batch_size", "demos", "seed", "train_seed", "eval_episodes")
+
+
+def collect_lr_sweep(task: str, outs: list[Path]) -> dict:
+    """The runs of one task that differ only in ``--lr``, from each folder's ``<task>/results.json``."""
+    runs = []
+    for o in outs:
+        f = o / task / "results.json"
+        if not f.exists():
+            raise SystemExit(f"--lr-sweep: {f} does not exist (run diffusion_baseline.py --task {task} --out {o})")
+        runs.append(json.loads(f.read_text()))
+    if len(runs) < 2:
+        raise SystemExit("--lr-sweep compares at least two runs")
+    for key in SWEEP_SIZES:
+        vals = sorted({r["args"][key] for r in runs})
+        if len(vals) > 1:
+            raise SystemExit(f"--lr-sweep: the runs differ in {key} ({vals}); an lr sweep compares runs that "
+                             "differ in --lr only")
+    lrs = [r["args"]["lr"] for r in runs]
+    if len(set(lrs)) < len(lrs):
+        raise SystemExit(f"--lr-sweep: two runs have the same lr ({sorted(lrs)})")
+    keep = ("curve", "loss_curve", "ddpm100_final", "train_cpu_s")
+    return {"task": task, "args": {k: runs[0]["args"][k] for k in SWEEP_SIZES},
+            "train_flags": runs[0]["train_flags"],
+            "runs": sorted(({"lr": r["args"]["lr"], **{k: r.get(k) for k in keep}} for r in runs),
+                           key=lambda r: r["lr"])}
+
+
+def write_lr_sweep_report(out: Path, sweep: dict) -> None:
+    """Table (success and training loss at every checkpoint, per lr) and two plots of one lr sweep."""
+    a, task = sweep["args"], sweep["task"]
+    n, seed0 = a["eval_episodes"], reporting.held_out_seed(a["seed"])
+    runs = sweep["runs"]
+    top = max(r["curve"][-1]["ddim10"]["success_rate"] for r in runs)
+    best = [r for r in runs if r["curve"][-1]["ddim10"]["success_rate"] == top]  # ties: all of them
+    lines = [f"# LeRobot diffusion on {task}: Adam lr sweep ({a['steps']} steps each)", "",
+             f"{a['demos']} demonstrations (recording env seeds {a['seed']}-{a['seed'] + a['demos'] - 1}); "
+             f"every success rate over {n} `lerobot-eval` episodes on held-out env seeds {seed0}-{seed0 + n - 1}, "
+             f"95% Wilson intervals; batch {a['batch_size']}, training seed {a['train_seed']}, one torch thread. "
+             f"Each lr is its own run of `lerobot-train {' '.join(sweep['train_flags'])} --policy.optimizer_lr=LR` "
+             f"(LeRobot's cosine schedule with its warm-up, so every run decays its lr to 0 at step {a['steps']}); "
+             "the training loss is the mean of the log lines over the "
+             f"{a['save_every']} steps before each checkpoint.", "",
+             "| lr | steps | training loss | change | DDIM-10 success | DDPM-100 success | train CPU |",
+             "|---:|---:|---:|---:|---|---|---:|"]
+    for r in runs:
+        prev = None
+        for c in r["curve"]:
+            last = c is r["curve"][-1]
+            loss = f"{c['loss']:.4f}" if c["loss"] is not None else "-"
+            change = f"{c['loss'] / prev - 1:+.0%}" if c["loss"] is not None and prev else "-"
+            prev = c["loss"]
+            ddpm = _cell(r["ddpm100_final"]) if last and r.get("ddpm100_final") else "-"
+            cpu = f"{r['train_cpu_s'] / 60:.1f} min" if last and r.get("train_cpu_s") else ""
+            ddim = _cell(c["ddim10"])
+            if last and r in best:
+                ddim = f"**{ddim}**"
+            lines.append(f"| {r['lr']:g} | {c['step']} | {loss} | {change} | {ddim} | {ddpm} | {cpu} |")
+    names = " and ".join(f"{r['lr']:g}" for r in best)
+    lines += ["", f"Highest DDIM-10 success at step {a['steps']}: lr {names}{' (tied)' if len(best) > 1 else ''}."]
+    (out / "lr_sweep.md").write_text("\n".join(lines) + "\n")
+    reporting.plot_curves(out / f"diffusion_lr_sweep_{task}.png",
+                          {f"lr {r['lr']:g}": ([c["step"] for c in r["curve"]],
+                                               [c["ddim10"]["success_rate"] for c in r["curve"]]) for r in runs},
+                          xlabel="lerobot-train steps", ylabel=f"DDIM-10 success ({n} held-out episodes)",
+                          title=f"{task}: LeRobot diffusion, lr sweep")
+    reporting.plot_curves(out / f"diffusion_lr_sweep_loss_{task}.png",
+                          {f"lr {r['lr']:g}": ([s for s, _ in r["loss_curve"]], [v for _, v in r["loss_curve"]])
+                           for r in runs if r.get("loss_curve")},
+                          xlabel="lerobot-train steps", ylabel="training loss (log scale)", logy=True,
+                          title=f"{task}: LeRobot diffusion training loss, lr sweep")
+    print("\n".join(lines))
 
 
 def _cell(info: dict) -> str:
@@ -258,6 +376,12 @@ def write_report(out: Path, args, res: dict) -> None:
         m = lat[name]
         lines.append(f"| {name} | {_cell(info)} | {nfe} | {m['ms']:.2f} | {m['params'] / 1e6:.2f}M | "
                      f"{args.steps} steps, {cpu} |")
+    if res.get("action_steps"):
+        lines += ["", f"The last checkpoint (step {args.steps}) executing fewer actions of each 16-action chunk before "
+                  "it re-plans (`lerobot-eval --policy.n_action_steps=K`; DDIM-10, so 10 network evaluations every K "
+                  "env steps):", "", "| actions executed per chunk | DDIM-10 success |", "|---:|---|",
+                  f"| 8 (trained with) | {_cell(last['ddim10'])} |"]
+        lines += [f"| {k} | {_cell(info)} |" for k, info in sorted(res["action_steps"].items(), key=lambda kv: -int(kv[0]))]
     if any("ensemble_0.01" in r.get("eval_variants", {}) for r in res["dmpo"]):
         lines += ["", "Temporal ensemble: the same checkpoint under `lerobot-eval --policy.n_action_steps=1 "
                   "--policy.temporal_ensemble_coeff=0.01` (one chunk per env step, so NFE and ms per env step are "
