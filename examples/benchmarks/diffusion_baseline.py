@@ -207,7 +207,7 @@ def main() -> None:
     for k in args.eval_action_steps:
         action_steps[str(k)] = _eval(args, final, out / f"eval_{run.name}_{args.steps}_ddim10_act{k}", data,
                                      [f"--policy.n_action_steps={k}"])
-        print(f"diffusion step {args.steps:6d}  DDIM-10, {k} actions per chunk "
+        print(f"diffusion step {args.steps:6d}  DDIM-10, executing {k} of each chunk "
               f"{action_steps[str(k)]['success_rate']:.0%}", flush=True)
 
     train_cpu = reporting.cpu_seconds(log)
