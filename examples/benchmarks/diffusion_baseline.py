@@ -149,9 +149,12 @@ def main() -> None:
         args.eval_action_steps = [int(k) for k in args.eval_action_steps.split(",") if k.strip()]
     except ValueError:
         p.error(f"--eval-action-steps takes comma-separated integers, got {args.eval_action_steps!r}")
-    # LeRobot's diffusion executes at most horizon - n_obs_steps + 1 = 16 - 2 + 1 actions of a chunk
-    if any(not 1 <= k <= 15 for k in args.eval_action_steps):
-        p.error(f"--eval-action-steps must lie in 1..15 (horizon 16, 2 observation frames), got {args.eval_action_steps}")
+    # LeRobot's diffusion executes at most horizon - n_obs_steps + 1 actions of a chunk
+    shape = task_bench.DIFFUSION_SHAPE
+    most = shape["horizon"] - shape["n_obs_steps"] + 1
+    if any(not 1 <= k <= most for k in args.eval_action_steps):
+        p.error(f"--eval-action-steps must lie in 1..{most} (horizon {shape['horizon']}, {shape['n_obs_steps']} "
+                f"observation frames), got {args.eval_action_steps}")
     if args.lr_sweep is not None:
         out = Path(args.out).resolve() / args.task
         if args.lr_sweep:
@@ -296,12 +299,8 @@ def write_lr_sweep_report(out: Path, sweep: dict) -> None:
              "| lr | steps | training loss | change | DDIM-10 success | DDPM-100 success | train CPU |",
              "|---:|---:|---:|---:|---|---|---:|"]
     for r in runs:
-        prev = None
-        for c in r["curve"]:
+        for c, loss, change in _loss_cells(r["curve"]):
             last = c is r["curve"][-1]
-            loss = f"{c['loss']:.4f}" if c["loss"] is not None else "-"
-            change = f"{c['loss'] / prev - 1:+.0%}" if c["loss"] is not None and prev else "-"
-            prev = c["loss"]
             ddpm = _cell(r["ddpm100_final"]) if last and r.get("ddpm100_final") else "-"
             cpu = f"{r['train_cpu_s'] / 60:.1f} min" if last and r.get("train_cpu_s") else ""
             ddim = _cell(c["ddim10"])
@@ -324,6 +323,16 @@ def write_lr_sweep_report(out: Path, sweep: dict) -> None:
     print("\n".join(lines))
 
 
+def _loss_cells(curve: list[dict]):
+    """Each checkpoint of a learning curve with its loss cell and the change against the previous window."""
+    prev = None
+    for c in curve:
+        loss = f"{c['loss']:.4f}" if c["loss"] is not None else "-"
+        change = f"{c['loss'] / prev - 1:+.0%}" if c["loss"] is not None and prev else "-"
+        prev = c["loss"]
+        yield c, loss, change
+
+
 def _cell(info: dict) -> str:
     lo, hi = info["ci95"]
     return f"{info['success_rate']:.0%} [{lo:.0%}, {hi:.0%}]"
@@ -342,11 +351,7 @@ def write_report(out: Path, args, res: dict) -> None:
              "", f"Training loss: mean of the log lines over the {args.save_every} steps before each checkpoint "
              "(the change against the previous checkpoint's window says whether it has flattened).", "",
              "| steps | training loss | change | DDIM-10 success |", "|---:|---:|---:|---|"]
-    prev = None
-    for c in res["curve"]:
-        loss = f"{c['loss']:.4f}" if c["loss"] is not None else "-"
-        change = f"{c['loss'] / prev - 1:+.0%}" if c["loss"] is not None and prev else "-"
-        prev = c["loss"]
+    for c, loss, change in _loss_cells(res["curve"]):
         lines.append(f"| {c['step']} | {loss} | {change} | {_cell(c['ddim10'])} |")
     if res["train_cpu_s"] and res["dmpo"]:
         per_step = res["train_cpu_s"] / args.steps
@@ -377,10 +382,12 @@ def write_report(out: Path, args, res: dict) -> None:
         lines.append(f"| {name} | {_cell(info)} | {nfe} | {m['ms']:.2f} | {m['params'] / 1e6:.2f}M | "
                      f"{args.steps} steps, {cpu} |")
     if res.get("action_steps"):
-        lines += ["", f"The last checkpoint (step {args.steps}) executing fewer actions of each 16-action chunk before "
-                  "it re-plans (`lerobot-eval --policy.n_action_steps=K`; DDIM-10, so 10 network evaluations every K "
-                  "env steps):", "", "| actions executed per chunk | DDIM-10 success |", "|---:|---|",
-                  f"| 8 (trained with) | {_cell(last['ddim10'])} |"]
+        shape = task_bench.DIFFUSION_SHAPE
+        lines += ["", f"The last checkpoint (step {args.steps}) executing fewer actions of each "
+                  f"{shape['horizon']}-action chunk before it re-plans (`lerobot-eval --policy.n_action_steps=K`; "
+                  "DDIM-10, so 10 network evaluations every K env steps):", "",
+                  "| actions executed per chunk | DDIM-10 success |", "|---:|---|",
+                  f"| {shape['n_action_steps']} (trained with) | {_cell(last['ddim10'])} |"]
         lines += [f"| {k} | {_cell(info)} |" for k, info in sorted(res["action_steps"].items(), key=lambda kv: -int(kv[0]))]
     if any("ensemble_0.01" in r.get("eval_variants", {}) for r in res["dmpo"]):
         lines += ["", "Temporal ensemble: the same checkpoint under `lerobot-eval --policy.n_action_steps=1 "
