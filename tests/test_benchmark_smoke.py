@@ -189,6 +189,55 @@ def test_bc_study_variant_names_pin_the_dispersive_term_and_the_recipe_off_is_th
     assert set(listed) <= set(strided) and "strided_no_dispersive" in listed, listed
 
 
+def _bc_study_args(stem: str):
+    """The ``bc_study.py`` flags a committed ``results/<stem>.json`` was run with, read from its name:
+    ``bc_study_<task>[_pixels<size>_<n>demos | _<n>demos | _<label>][_evalseed<seed>]``."""
+    import argparse
+
+    import bc_study
+
+    task, rest = re.fullmatch(r"bc_study_(PickCube-v1|FetchPickAndPlace-v4)(.*)", stem).groups()
+    args = argparse.Namespace(task=task, obs_type="state", image_size=64, demos=100, seed=0, batch_size=64,
+                              eval_episodes=100, eval_seed=None)
+    if m := re.search(r"_pixels(\d+)_(\d+)demos", rest):
+        args.obs_type, args.image_size, args.demos = "pixels_agent_pos", int(m[1]), int(m[2])
+    elif m := re.search(r"_(\d+)demos", rest):
+        args.demos = int(m[1])
+    if m := re.search(r"_evalseed(\d+)", rest):
+        args.eval_seed = int(m[1])
+    args.eval_seed = bc_study._eval_seed(args)
+    return args
+
+
+def test_every_committed_bc_study_table_regenerates_from_its_json(tmp_path, monkeypatch):
+    """Each ``results/bc_study_*.md`` is what ``bc_study.write`` makes of the JSON beside it, byte for byte:
+    no table row without its per-run result, and the header's episode count and env seeds are those the
+    rows were evaluated on, not the defaults of the command that rewrote it (the pixel study ran 50
+    episodes per cell, the state studies 100)."""
+    sys.path.insert(0, str(SCRIPT.parent))
+    import bc_study
+
+    for plot in ("plot_pooled", "plot_learning_curves", "plot_eval_variants"):  # the tables are under test
+        monkeypatch.setattr(bc_study, plot, lambda *a, **k: None)
+    committed = sorted((SCRIPT.parent / "results").glob("bc_study_*.json"))
+    assert len(committed) >= 7
+    for path in committed:
+        args = _bc_study_args(path.stem)
+        out = tmp_path / path.stem
+        out.mkdir()
+        rows = json.loads(path.read_text())
+        bc_study.write(out, args, rows)
+        (md,) = out.glob("results*.md")
+        assert md.read_text() == path.with_suffix(".md").read_text(), path.name
+        header = md.read_text().splitlines()[0]
+        first = min(r["1-step"]["seeds"]["eval_seeds"][0] for r in rows)
+        n = {r["1-step"]["n_episodes"] for r in rows}
+        assert f"over {'-'.join(map(str, sorted(n)))} held-out episodes" in header and f"env seeds {first}-" in \
+            header, (path.name, header)
+    pixels = json.loads((SCRIPT.parent / "results" / "bc_study_PickCube-v1_pixels64_100demos.json").read_text())
+    assert {r["1-step"]["n_episodes"] for r in pixels} == {50}  # so the header check above is not vacuous
+
+
 def test_diffusion_baseline_report_regenerates_the_committed_table_and_refuses_an_unknown_variant(tmp_path):
     """``diffusion_baseline.py --report-only`` rebuilds results.md from results.json alone (with the sizes of
     the run, whatever this command's flags): the committed PickCube table comes back byte for byte; asking

@@ -252,17 +252,29 @@ def paired(rows: list[dict]) -> tuple[int, int, float] | None:
     return only4, only1, reporting.mcnemar_exact(only4, only1)
 
 
+def _episodes_measured(args, results: list[dict]) -> tuple[str, int, int]:
+    """Episodes per cell and the first and last held-out env seed as the rows' evaluations ran them, so a
+    ``--report-only`` run states the study's sizes, not its own flags' (rows without evaluations: the flags).
+    Cells of different sizes read as "50-100"."""
+    evals = [r[f"{k}-step"] for r in results for k in (1, 4)]
+    counts = sorted({e["n_episodes"] for e in evals}) or [args.eval_episodes]
+    seeds = [e["seeds"]["eval_seeds"] for e in evals if "seeds" in e]
+    first = min((s[0] for s in seeds), default=_eval_seed(args))
+    last = max((s[-1] for s in seeds), default=_eval_seed(args) + counts[-1] - 1)
+    return (str(counts[0]) if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"), first, last
+
+
 def write(out: Path, args, results: list[dict]) -> None:
     results.sort(key=lambda r: (r["variant"], r["train_steps"], r.get("train_seed", 0)))
     suffix = _seed_suffix(args)
     _backfill_episodes(out, suffix, results)
     (out / f"results{suffix}.json").write_text(json.dumps(results, indent=2, default=str))
-    n = args.eval_episodes
+    n, first, last = _episodes_measured(args, results)
     lines = [
         f"# BC study on {args.task}{_obs_label(args)}: {args.demos} demonstrations "
         f"(env seeds {args.seed}-{args.seed + args.demos - 1}), "
         f"batch {args.batch_size}, `lerobot-eval` over {n} held-out episodes per cell "
-        f"(env seeds {_eval_seed(args)}-{_eval_seed(args) + n - 1}), "
+        f"(env seeds {first}-{last}), "
         "95% Wilson intervals. Train wall: elapsed time (other jobs may have shared the two cores); train CPU: "
         "user + system CPU time of the lerobot-train process (one torch thread; '-' where not recorded).", "",
         "| variant | overrides | train steps | train seed | train wall | train CPU | 1 step | 4 steps (same checkpoint) "
