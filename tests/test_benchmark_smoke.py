@@ -263,6 +263,28 @@ def test_diffusion_baseline_report_regenerates_the_committed_table_and_refuses_a
     assert proc.returncode != 0 and "'nope' is not in" in proc.stderr and "['obs2_mix_0.25']" in proc.stderr
 
 
+def test_every_committed_diffusion_report_regenerates_from_its_json(tmp_path, monkeypatch):
+    """Each committed ``diffusion_baseline_*`` / ``diffusion_same_budget_*`` report is what
+    ``write_report`` makes of its JSON with the run's own arguments (stored in it), byte for byte."""
+    import argparse
+
+    sys.path.insert(0, str(SCRIPT.parent))
+    import diffusion_baseline
+
+    from lerobot_dmpo import reporting
+
+    monkeypatch.setattr(reporting, "plot_curves", lambda *a, **k: None)  # the tables are under test
+    results = SCRIPT.parent / "results"
+    committed = sorted([*results.glob("diffusion_baseline_*.json"), *results.glob("diffusion_same_budget_*.json")])
+    assert len(committed) >= 6
+    for path in committed:
+        res = json.loads(path.read_text())
+        out = tmp_path / path.stem
+        out.mkdir()
+        diffusion_baseline.write_report(out, argparse.Namespace(**res["args"]), res)
+        assert (out / "results.md").read_text() == path.with_suffix(".md").read_text(), path.name
+
+
 def test_diffusion_lr_sweep_compares_runs_that_differ_in_lr_only_and_its_committed_report_regenerates(tmp_path):
     """``--lr-sweep`` gathers finished runs (one ``--out`` each) into one table: the committed Fetch sweep's
     report comes back byte for byte from its JSON; the best final DDIM-10 rows (ties too) are in bold; runs that
