@@ -231,9 +231,9 @@ def test_every_committed_bc_study_table_regenerates_from_its_json(tmp_path, monk
         assert md.read_text() == path.with_suffix(".md").read_text(), path.name
         header = md.read_text().splitlines()[0]
         first = min(r["1-step"]["seeds"]["eval_seeds"][0] for r in rows)
-        n = {r["1-step"]["n_episodes"] for r in rows}
-        assert f"over {'-'.join(map(str, sorted(n)))} held-out episodes" in header and f"env seeds {first}-" in \
-            header, (path.name, header)
+        n = {r[f"{k}-step"]["n_episodes"] for r in rows for k in (1, 4)}
+        sizes = str(min(n)) if len(n) == 1 else f"{min(n)}-{max(n)}"
+        assert f"over {sizes} held-out episodes" in header and f"env seeds {first}-" in header, (path.name, header)
     pixels = json.loads((SCRIPT.parent / "results" / "bc_study_PickCube-v1_pixels64_100demos.json").read_text())
     assert {r["1-step"]["n_episodes"] for r in pixels} == {50}  # so the header check above is not vacuous
 
