@@ -130,6 +130,47 @@ def test_bc_study_trains_evaluates_one_and_four_steps_on_held_out_seeds(tmp_path
     assert (tmp_path / "FetchReach-v4" / "inference_FetchReach-v4.png").is_file()
 
 
+def test_bc_study_refuses_an_unknown_reference_variant(tmp_path):
+    cmd = [sys.executable, str(SCRIPT.parent / "bc_study.py"), "--reference", "no_such_variant", "--out", str(tmp_path)]
+    proc = subprocess.run(cmd, env=TEST_ENV, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "unknown --reference 'no_such_variant'" in proc.stderr
+    assert not any(tmp_path.iterdir())  # refused before recording anything
+
+
+def test_bc_study_compares_each_variant_with_the_reference_seed_for_seed_and_episode_by_episode():
+    """``against_reference`` pairs each run with the reference's run of the same training seed and counts the
+    env seeds only one of them solved; checked against a direct count over the committed pixel study, and a
+    run whose reference ran on other env seeds is refused, not paired."""
+    sys.path.insert(0, str(SCRIPT.parent))
+    import bc_study
+
+    rows = json.loads((SCRIPT.parent / "results" / "bc_study_PickCube-v1_pixels64_100demos.json").read_text())
+    ref = [r for r in rows if r["variant"] == "strided_no_dispersive"]
+    mine = [r for r in rows if r["variant"] == "strided_dispersive"]
+    assert len(ref) == len(mine) == 3
+    got = bc_study.against_reference(mine, ref, 1)
+    only_mine = only_ref = 0
+    for r in mine:
+        (t,) = [x for x in ref if x["train_seed"] == r["train_seed"]]
+        a, b = t["1-step"], r["1-step"]
+        assert a["env_seeds"] == b["env_seeds"]
+        only_mine += sum(y and not x for x, y in zip(a["episode_successes"], b["episode_successes"], strict=True))
+        only_ref += sum(x and not y for x, y in zip(a["episode_successes"], b["episode_successes"], strict=True))
+    assert got["paired"][:2] == (only_mine, only_ref) and only_mine + only_ref > 0
+    assert got["paired"][2] == pytest.approx(bc_study.reporting.mcnemar_exact(only_mine, only_ref))
+    assert got["seeds"] == [0, 1, 2]
+    assert got["rate"] == pytest.approx(sum(r["1-step"]["successes"] for r in mine) / 150)
+    assert got["ref_rate"] == pytest.approx(sum(r["1-step"]["successes"] for r in ref) / 150)
+    assert got["per_seed"] == pytest.approx([100 * (r["1-step"]["success_rate"] - t["1-step"]["success_rate"])
+                                             for r, t in zip(mine, ref, strict=True)])
+    # a variant run on seeds the reference lacks has nothing to pair with
+    assert bc_study.against_reference([{**mine[0], "train_seed": 7}], ref, 1) is None
+    shifted = json.loads(json.dumps(mine))
+    shifted[0]["1-step"]["env_seeds"] = [s + 1 for s in shifted[0]["1-step"]["env_seeds"]]
+    with pytest.raises(ValueError, match="different env seeds"):
+        bc_study.against_reference(shifted, ref, 1)
+
+
 def test_bc_study_refuses_an_unknown_inference_time_override(tmp_path):
     cmd = [sys.executable, str(SCRIPT.parent / "bc_study.py"), "--eval-variants", "act2,act99", "--out", str(tmp_path)]
     proc = subprocess.run(cmd, env=TEST_ENV, capture_output=True, text=True, timeout=120)
@@ -206,6 +247,8 @@ def _bc_study_args(stem: str):
     if m := re.search(r"_evalseed(\d+)", rest):
         args.eval_seed = int(m[1])
     args.eval_seed = bc_study._eval_seed(args)
+    md = (SCRIPT.parent / "results" / f"{stem}.md").read_text()  # a table against a reference variant names it
+    args.reference = m[1] if (m := re.search(r"^Against `([\w.-]+)`", md, re.M)) else None
     return args
 
 

@@ -234,22 +234,76 @@ def _backfill_episodes(out: Path, suffix: str, results: list[dict]) -> None:
                     ev["episode_successes"] = fresh["episode_successes"]
 
 
+def _discordant(pairs: list[tuple[dict, dict, str]]) -> tuple[int, int, float] | None:
+    """Episodes only the second evaluation of each pair solved, only the first solved, and the exact McNemar
+    p of the difference, pooled over ``pairs`` of evaluations on the same env seeds (the third item names the
+    pair in an error); None when an evaluation lacks its per-episode successes."""
+    only_b = only_a = 0
+    for a_eval, b_eval, what in pairs:
+        if "episode_successes" not in a_eval or "episode_successes" not in b_eval:
+            return None
+        if a_eval["env_seeds"] != b_eval["env_seeds"]:
+            raise ValueError(f"{what}: the two evaluations ran on different env seeds, so they cannot be paired")
+        for a, b in zip(a_eval["episode_successes"], b_eval["episode_successes"], strict=True):
+            only_b += b and not a
+            only_a += a and not b
+    return only_b, only_a, reporting.mcnemar_exact(only_b, only_a)
+
+
 def paired(rows: list[dict]) -> tuple[int, int, float] | None:
     """Episodes only 4 steps solved, only 1 step solved, and the exact McNemar p of the difference, pooled
     over ``rows`` (the same checkpoint sampled both ways on the same env seeds); None when a row lacks its
     per-episode successes."""
-    only4 = only1 = 0
-    for r in rows:
-        one, four = r["1-step"], r["4-step"]
-        if "episode_successes" not in one or "episode_successes" not in four:
-            return None
-        if one["env_seeds"] != four["env_seeds"]:
-            raise ValueError(f"{r['variant']} seed {r.get('train_seed', 0)}: the 1- and 4-step evaluations ran on "
-                             "different env seeds, so they cannot be paired")
-        for a, b in zip(one["episode_successes"], four["episode_successes"], strict=True):
-            only4 += b and not a
-            only1 += a and not b
-    return only4, only1, reporting.mcnemar_exact(only4, only1)
+    return _discordant([(r["1-step"], r["4-step"], f"{r['variant']} seed {r.get('train_seed', 0)}, 1 vs 4 steps")
+                        for r in rows])
+
+
+def against_reference(rows: list[dict], reference: list[dict], k: int) -> dict | None:
+    """``k``-step success of ``rows`` against the ``reference`` variant's runs of the same training seeds,
+    episode by episode on the same env seeds: the seeds paired, both pooled rates, the per-seed differences
+    (points), and the discordant episodes (only the variant / only the reference solved) with their exact
+    McNemar p (None: no common training seed)."""
+    ref = {r.get("train_seed", 0): r for r in reference}
+    mine = [r for r in rows if r.get("train_seed", 0) in ref]
+    if not mine:
+        return None
+    seeds = [r.get("train_seed", 0) for r in mine]
+    key = f"{k}-step"
+    rate = sum(r[key]["successes"] for r in mine) / sum(r[key]["n_episodes"] for r in mine)
+    ref_rate = sum(ref[s][key]["successes"] for s in seeds) / sum(ref[s][key]["n_episodes"] for s in seeds)
+    twin = [(r, ref[r.get("train_seed", 0)]) for r in mine]
+    per_seed = [100 * (r[key]["success_rate"] - t[key]["success_rate"]) for r, t in twin]
+    pair = _discordant([(t[key], r[key], f"{r['variant']} vs {t['variant']} seed {r.get('train_seed', 0)}, {k} "
+                         "step(s)") for r, t in twin])
+    return {"seeds": seeds, "rate": rate, "ref_rate": ref_rate, "per_seed": per_seed, "paired": pair}
+
+
+def _reference_table(groups: dict[tuple[str, int], list[dict]], reference: str) -> list[str]:
+    """Markdown lines: every other variant's one- and four-step success against ``reference`` at the same
+    budget, seed for seed (no reference rows: an error naming the variants the study has)."""
+    if not any(name == reference for name, _ in groups):
+        raise SystemExit(f"--reference {reference}: the study has no such variant; it has "
+                         f"{sorted({name for name, _ in groups})}")
+    lines = ["", f"Against `{reference}`, seed for seed: each run beside the reference's run of the same training "
+             "seed and budget, episode by episode on the same env seeds (initial states); the episodes only one "
+             "of the two solved test the difference (two-sided exact McNemar test; '-': a run without "
+             "per-episode results):", "",
+             "| variant | train steps | seeds | 1 step: variant / reference | difference (points) | per seed "
+             "| only variant / only reference solved (p) | 4 steps: difference (points) (p) |",
+             "|---|---:|---:|---|---:|---|---|---|"]
+    for (name, steps), rs in groups.items():
+        if name == reference or (reference, steps) not in groups:
+            continue
+        one, four = (against_reference(rs, groups[(reference, steps)], k) for k in (1, 4))
+        if one is None:
+            continue
+        pair = "-" if one["paired"] is None else "{} / {} (p = {:.2g})".format(*one["paired"])
+        four_p = "" if four["paired"] is None else f" (p = {four['paired'][2]:.2g})"
+        lines.append(f"| {name} | {steps} | {len(one['seeds'])} | {one['rate']:.1%} / {one['ref_rate']:.1%} | "
+                     f"{100 * (one['rate'] - one['ref_rate']):+.1f} | "
+                     f"{', '.join(f'{d:+.0f}' for d in one['per_seed'])} | {pair} | "
+                     f"{100 * (four['rate'] - four['ref_rate']):+.1f}{four_p} |")
+    return lines
 
 
 def _episodes_measured(args, results: list[dict]) -> tuple[str, int, int]:
@@ -311,6 +365,8 @@ def write(out: Path, args, results: list[dict]) -> None:
         lines.append(f"| {name} | {steps} | {len(rs)} | {n_ep} | {cells[0]} | {cells[1]} | "
                      f"{100 * (rates[1] - rates[0]):+.1f} | {pair_cell} |")
     lines += _eval_variant_table(groups)
+    if getattr(args, "reference", None):
+        lines += _reference_table(groups, args.reference)
     (out / f"results{suffix}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     # plot titles name the observations too (the file names carry them in the study folder's name)
@@ -487,6 +543,9 @@ def main() -> None:
     p.add_argument("--eval-seed", type=int, default=None,
                    help="first env seed of the evaluations (default: --seed + 1,000,000); another value confirms "
                         "a setting chosen on the default seeds on fresh ones (results_evalseed<N>.md)")
+    p.add_argument("--reference", default=None,
+                   help="a variant of the study (e.g. the defaults) to compare every other one with, seed for seed "
+                        "and episode by episode (an extra table in results.md)")
     p.add_argument("--out", default="outputs/benchmarks/bc_study")
     p.add_argument("--list", action="store_true", help="print the variants and exit")
     p.add_argument("--report-only", action="store_true",
@@ -503,6 +562,8 @@ def main() -> None:
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
         raise SystemExit(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
+    if args.reference is not None and args.reference not in VARIANTS:
+        raise SystemExit(f"unknown --reference {args.reference!r}; choose from {list(VARIANTS)}")
     args.eval_variants = [e for e in args.eval_variants.split(",") if e]
     unknown = [e for e in args.eval_variants if e not in EVAL_VARIANTS]
     if unknown:
