@@ -87,10 +87,11 @@ bench-bc: $(STAMP)
 	$(VENV)/bin/python examples/benchmarks/bc_study.py --task FetchPickAndPlace-v4 --variants $(BC_VARIANTS) --train-seeds 0,1
 
 ## The dispersive study: PickCube-v1 from its camera (64x64 + state), 20 and 100 demos, 3 training seeds,
-## the dispersive loss on each layer and off, the ViT's strided stem, 2,000 steps (about 20 CPU-minutes of
-## training and 7 of evaluation per run here: 30 runs, many CPU-hours).
-DISPERSIVE_VARIANTS ?= strided_no_dispersive,strided_dispersive,strided_disp_early,strided_disp_mid,strided_disp_late
-DISPERSIVE_ARGS ?= --steps 2000 --train-seeds 0,1,2 --eval-episodes 50
+## the dispersive loss off, on each layer and with each loss, the ViT's strided stem, 2,000 steps (about 17
+## CPU-minutes of training and 7 of evaluation per run here: 48 runs, about 10 hours two at a time), each
+## variant against the defaults seed for seed.
+DISPERSIVE_VARIANTS ?= strided_no_dispersive,strided_dispersive,strided_disp_early,strided_disp_mid,strided_disp_late,strided_disp_cosine,strided_disp_hinge,strided_disp_covariance
+DISPERSIVE_ARGS ?= --steps 2000 --train-seeds 0,1,2 --eval-episodes 50 --reference strided_no_dispersive
 bench-dispersive: $(STAMP)
 	for n in 20 100; do \
 	  $(VENV)/bin/python examples/benchmarks/bc_study.py --task PickCube-v1 --obs-type pixels_agent_pos --demos $$n \

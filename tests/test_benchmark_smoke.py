@@ -218,7 +218,7 @@ def test_bc_study_variant_names_pin_the_dispersive_term_and_the_recipe_off_is_th
         assert str(fields[key].default) == value, (key, fields[key].default, value)
     assert bc_study._set(["--a=1", "--b=2"], "--a=3", "--c=4") == ["--b=2", "--a=3", "--c=4"]
     # the pixel study's variants are their state-study twins with the strided ViT stem, and `make
-    # bench-dispersive` names only variants that exist
+    # bench-dispersive` runs every one of them against the defaults
     twins = {"strided_no_dispersive": "rec_no_dispersive", "strided_dispersive": "obs2_mix_0.25"}
     strided = [n for n in bc_study.VARIANTS if n.startswith("strided_")]
     assert len(strided) == 8
@@ -227,7 +227,9 @@ def test_bc_study_variant_names_pin_the_dispersive_term_and_the_recipe_off_is_th
         assert bc_study.VARIANTS[name] == [*bc_study.VARIANTS[twin], "--policy.vit_stem=strided"], name
     make = (SCRIPT.parents[2] / "Makefile").read_text()
     listed = re.search(r"^DISPERSIVE_VARIANTS \?= (\S+)$", make, re.M).group(1).split(",")
-    assert set(listed) <= set(strided) and "strided_no_dispersive" in listed, listed
+    assert sorted(listed) == sorted(strided), listed
+    args = re.search(r"^DISPERSIVE_ARGS \?= (.+)$", make, re.M).group(1).split()
+    assert args[args.index("--reference") + 1] == "strided_no_dispersive", args
 
 
 def _bc_study_args(stem: str):
