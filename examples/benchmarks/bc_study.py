@@ -264,18 +264,15 @@ def against_reference(rows: list[dict], reference: list[dict], k: int) -> dict |
     (points), and the discordant episodes (only the variant / only the reference solved) with their exact
     McNemar p (None: no common training seed)."""
     ref = {r.get("train_seed", 0): r for r in reference}
-    mine = [r for r in rows if r.get("train_seed", 0) in ref]
-    if not mine:
+    twin = [(r, ref[r.get("train_seed", 0)]) for r in rows if r.get("train_seed", 0) in ref]
+    if not twin:
         return None
-    seeds = [r.get("train_seed", 0) for r in mine]
     key = f"{k}-step"
-    rate = sum(r[key]["successes"] for r in mine) / sum(r[key]["n_episodes"] for r in mine)
-    ref_rate = sum(ref[s][key]["successes"] for s in seeds) / sum(ref[s][key]["n_episodes"] for s in seeds)
-    twin = [(r, ref[r.get("train_seed", 0)]) for r in mine]
     per_seed = [100 * (r[key]["success_rate"] - t[key]["success_rate"]) for r, t in twin]
     pair = _discordant([(t[key], r[key], f"{r['variant']} vs {t['variant']} seed {r.get('train_seed', 0)}, {k} "
                          "step(s)") for r, t in twin])
-    return {"seeds": seeds, "rate": rate, "ref_rate": ref_rate, "per_seed": per_seed, "paired": pair}
+    return {"seeds": [r.get("train_seed", 0) for r, _ in twin], "rate": pooled([r for r, _ in twin], k)[0],
+            "ref_rate": pooled([t for _, t in twin], k)[0], "per_seed": per_seed, "paired": pair}
 
 
 def _reference_table(groups: dict[tuple[str, int], list[dict]], reference: str) -> list[str]:
