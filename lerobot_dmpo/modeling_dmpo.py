@@ -22,7 +22,7 @@ from .generative.diffusion import ddpm_loss
 from .generative.dispersive import FeatureCapture, dispersive_loss
 from .generative.flow import flow_matching_loss
 from .generative.meanflow import meanflow_loss, sample_times
-from .nn.critic import CriticEnsemble
+from .nn.critic import CriticEnsemble, pick_best
 from .nn.encoders import ObservationEncoder
 from .nn.velocity import ExplorationStd, ResidualMLPVelocity, select_blocks
 
@@ -303,8 +303,7 @@ class DMPOPolicy(PreTrainedPolicy):
         start = self.config.n_obs_steps - 1
         rows = chunks[:, start : start + self.config.n_action_steps]
         q = self.critic_values(rep, rows).mean(0).reshape(k, b)
-        best = q.argmax(0)
-        return chunks.reshape(k, b, *shape[2:])[best, torch.arange(b, device=best.device)]
+        return pick_best(q, chunks.reshape(k, b, *shape[2:]))[1]
 
     def get_optim_params(self):
         return self.model.parameters()

@@ -16,6 +16,7 @@ from tensordict import TensorDict
 from lerobot_dmpo.configuration_dmpo import DMPOConfig
 from lerobot_dmpo.envs.record import record_dataset
 from lerobot_dmpo.modeling_dmpo import DMPOPolicy
+from lerobot_dmpo.nn.critic import pick_best
 from torchrl_ext.actors import DMPOActor
 from torchrl_ext.objectives import MeanFlowQLoss, export_critics, import_critics, make_dmpo_qvalue
 from torchrl_ext.qlearn import QLearnConfig, load_transitions, run
@@ -58,6 +59,18 @@ def test_best_of_k_policy_executes_the_chunk_the_critics_value_most():
     with pytest.raises(ValueError, match="num_action_candidates=3"):
         policy.config.num_action_candidates = 3
         policy.predict_action_chunk(obs, noise=noise[0])
+
+
+def test_pick_best_selects_per_column_and_refuses_candidates_of_another_shape():
+    values = torch.tensor([[0.1, 2.0, -1.0], [0.5, 1.0, -3.0]])  # (K=2, B=3): winners 1, 0, 0
+    cands = torch.arange(2 * 3 * 4, dtype=torch.float32).reshape(2, 3, 4)
+    best_value, best_cand = pick_best(values, cands)
+    torch.testing.assert_close(best_value, torch.tensor([0.5, 2.0, -1.0]))
+    torch.testing.assert_close(best_cand, torch.stack([cands[1, 0], cands[0, 1], cands[0, 2]]))
+    with pytest.raises(ValueError, match=r"\(K, B\) = \(2, 3\)"):
+        pick_best(values, cands[:, :2])
+    with pytest.raises(ValueError, match="shape \\(K, B\\)"):
+        pick_best(values[0], cands)
 
 
 def test_best_of_k_needs_critics_and_critics_need_state_inputs():

@@ -508,8 +508,9 @@ def plot_pooled(path: Path, groups: dict[tuple[str, int], list[dict]], task: str
         xs = [i + (j - 0.5) * 0.38 for i in range(len(keys))]
         ax.bar(xs, rates, width=0.38, yerr=err, capsize=3, label=f"{k} step{'s' if k > 1 else ''}")
     ax.set_xticks(range(len(keys)))
+    crowded = len(keys) > 5  # side by side, the two-line labels of six or more bars run into each other
     ax.set_xticklabels([f"{name}\n{steps} steps, {len(groups[(name, steps)])} seed(s)" for name, steps in keys],
-                       fontsize=7)
+                       fontsize=7, rotation=30 if crowded else 0, ha="right" if crowded else "center")
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (held-out seeds)")
     ax.set_title(f"{task}\n1 vs 4 MeanFlow steps of the same checkpoint (95% CI)", fontsize=10)

@@ -13,7 +13,24 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-__all__ = ["CriticEnsemble", "CriticNet"]
+__all__ = ["CriticEnsemble", "CriticNet", "pick_best"]
+
+
+def pick_best(values: Tensor, *candidates: Tensor) -> tuple[Tensor, ...]:
+    """The selection step of value-guided best-of-K, shared by the LeRobot policy and the TorchRL loss.
+
+    ``values`` ``(K, B)`` are the candidates' values; returns, per column ``b``, the highest value ``(B,)``
+    followed by each ``candidates`` tensor ``(K, B, ...)`` at that candidate ``(B, ...)``.
+    """
+    if values.dim() != 2:
+        raise ValueError(f"pick_best needs values of shape (K, B), got {tuple(values.shape)}")
+    best = values.argmax(0)
+    idx = torch.arange(values.shape[1], device=values.device)
+    for c in candidates:
+        if tuple(c.shape[:2]) != tuple(values.shape):
+            raise ValueError(f"pick_best: candidates of shape {tuple(c.shape)} do not start with the values' "
+                             f"(K, B) = {tuple(values.shape)}")
+    return (values[best, idx], *(c[best, idx] for c in candidates))
 
 
 class CriticNet(nn.Module):

@@ -45,7 +45,7 @@ from torch import Tensor, nn
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import ValueEstimators, _vmap_func, dispatch_value_estimator
 
-from lerobot_dmpo.nn.critic import CriticNet
+from lerobot_dmpo.nn.critic import CriticNet, pick_best
 
 from ..actors import DMPOActor
 
@@ -259,11 +259,9 @@ class MeanFlowQLoss(LossModule):
         q = self._q(rep, rows, params).reshape(-1, k, n)
         agg = aggregation or self.q_aggregation
         q = q.min(0).values if agg == "min" else q.mean(0)
-        best, idx = q.argmax(0), torch.arange(n)
-        chosen = rows.reshape(k, n, *rows.shape[1:])[best, idx]
-        out = (chosen.reshape(*batch, *chosen.shape[1:]), q[best, idx].reshape(batch), q.reshape(k, *batch))
+        value, chosen, chunk = pick_best(q, rows.reshape(k, n, *rows.shape[1:]), chunks.reshape(k, n, *chunks.shape[1:]))
+        out = (chosen.reshape(*batch, *chosen.shape[1:]), value.reshape(batch), q.reshape(k, *batch))
         if return_chunk:
-            chunk = chunks.reshape(k, n, *chunks.shape[1:])[best, idx]
             out = (*out, chunk.reshape(*batch, *chunk.shape[1:]))
         return out
 
