@@ -2,7 +2,7 @@
 
 CleanRL-style: every step of the algorithm is written out below; the PPO epochs themselves are
 ``torchrl_ext.ppo.ppo_update``, the same function the console script ``dmpo-finetune``
-(torchrl_ext/finetune.py) runs (which adds the other algorithms, resuming, periodic checkpoints and
+(torchrl_ext/finetune/) runs (which adds the other algorithms, resuming, periodic checkpoints and
 metric files).
 
     python examples/finetune_dmpo.py --checkpoint=outputs/bc/checkpoints/last/pretrained_model \\
@@ -29,15 +29,16 @@ from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from torchrl.objectives.value import GAE
 from tqdm import tqdm
 
-import lerobot_dmpo  # noqa: F401  (registers the dmpo policy type)
+import lerobot_policy_dmpo  # noqa: F401  (registers the dmpo policy type, as LeRobot's plugin discovery does)
 from lerobot_dmpo.envs.tasks import held_out_seed
 from torchrl_ext.actors import DMPOActor
 from torchrl_ext.checkpoint import save_lerobot_checkpoint
 from torchrl_ext.critics import make_dmpo_critic
 from torchrl_ext.envs import executed_env_steps, make_dmpo_env
 from torchrl_ext.objectives.dmpo import BCSchedule, DMPOLoss
-from torchrl_ext.ppo import PPOUpdateConfig, episode_stats, evaluate, ppo_update
+from torchrl_ext.ppo import PPOUpdateConfig, episode_stats, ppo_update
 from torchrl_ext.testing import tiny_dmpo_policy
+from torchrl_ext.training import evaluate
 
 
 @dataclass

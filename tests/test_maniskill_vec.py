@@ -112,7 +112,7 @@ def test_gpu_backend_many_envs_in_one_process():
 
 
 def test_finetune_sim_backend_options_are_validated():
-    from torchrl_ext.finetune import FinetuneConfig, _gpu_sim_factory
+    from torchrl_ext.finetune import FinetuneConfig, gpu_sim_factory
 
     with pytest.raises(ValueError, match="sim_backend"):
         FinetuneConfig(sim_backend="gpu")
@@ -123,7 +123,7 @@ def test_finetune_sim_backend_options_are_validated():
     pol, pre, post = tiny_dmpo_policy(10, 4)
     actor = DMPOActor(pol, preprocessor=pre, postprocessor=post)
     with pytest.raises(ValueError, match="needs a ManiSkill task"):
-        _gpu_sim_factory(FinetuneConfig(task="FetchReach-v4", sim_backend="physx_cuda"), actor)
+        gpu_sim_factory(FinetuneConfig(task="FetchReach-v4", sim_backend="physx_cuda"), actor)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="physx_cuda needs a CUDA GPU (none on this machine)")

@@ -127,13 +127,13 @@ def _rows(out: Path) -> list[dict]:
 def test_multi_sync_run_checkpoints_counts_env_steps_and_resumes_like_the_uninterrupted_run(ckpt, tmp_path):
     """3 iterations at once vs. 2 + a resume to 3: the same metrics (env steps included) and weights."""
     run(_cfg(ckpt, tmp_path / "once", total_env_steps=192))
-    main([f"--checkpoint={ckpt}", "--task=toy_reach", f"--output_dir={tmp_path / 'twice'}", "--seed=0",
-          "--num_envs=4", "--collector=multi_sync", "--collector_workers=2", "--collector_start_method=fork",
-          "--env_steps_per_batch=64", "--minibatch_size=16", "--num_epochs=2", "--actor_lr=3e-5",
-          "--exploration_sigma_min=0.1", "--exploration_sigma_max=1.0", "--reward_scale=0.1", "--bc_coeff=0.2",
-          "--critic_warmup_iters=1", "--eval_every=0", "--eval_episodes=2", "--save_every=2", "--progress=false",
-          "--total_env_steps=128"])
-    main(["--resume=true", f"--output_dir={tmp_path / 'twice'}", "--total_env_steps=192"])
+    assert main([f"--checkpoint={ckpt}", "--task=toy_reach", f"--output_dir={tmp_path / 'twice'}", "--seed=0",
+                 "--num_envs=4", "--collector=multi_sync", "--collector_workers=2", "--collector_start_method=fork",
+                 "--env_steps_per_batch=64", "--minibatch_size=16", "--num_epochs=2", "--actor_lr=3e-5",
+                 "--exploration_sigma_min=0.1", "--exploration_sigma_max=1.0", "--reward_scale=0.1", "--bc_coeff=0.2",
+                 "--critic_warmup_iters=1", "--eval_every=0", "--eval_episodes=2", "--save_every=2", "--progress=false",
+                 "--total_env_steps=128"]) == 0
+    assert main(["--resume=true", f"--output_dir={tmp_path / 'twice'}", "--total_env_steps=192"]) == 0
 
     once, twice = _rows(tmp_path / "once"), _rows(tmp_path / "twice")
     train = [r for r in once if "approx_kl" in r]

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load_file
 from tensordict import TensorDict
 
 from lerobot_dmpo.configuration_dmpo import DMPOConfig
@@ -195,6 +196,15 @@ def test_dataset_without_rewards_is_refused_with_the_columns_named(reach_dataset
         load_transitions(reach_dataset, actor)
 
 
+def test_dataset_of_another_task_is_refused_naming_the_dataset(mixed):
+    data, _ = mixed
+    policy, pre, post = tiny_dmpo_policy(7, 4, horizon=H, n_action_steps=N, seed=0)  # not the dataset's state
+    actor = DMPOActor(policy, preprocessor=pre, postprocessor=post)
+    with pytest.raises(ValueError, match=r"the dataset .*mixed does not fit the checkpoint: `observation.state` "
+                                         r"is \(\d+,\) in the dataset, \(7,\) in the policy"):
+        load_transitions(data, actor)
+
+
 def _cfg(data: Path, ckpt: Path, out: Path, **kw) -> QLearnConfig:
     base = dict(checkpoint=str(ckpt), dataset_root=str(data), task=TASK, output_dir=str(out), offline_steps=20,
                 online_env_steps=24, num_envs=2, env_steps_per_batch=12, batch_size=16, num_candidates=3,
@@ -209,8 +219,12 @@ def test_qlearn_offline_then_online_then_resume_writes_a_best_of_k_lerobot_check
     out = tmp_path / "mfq"
     first = run(_cfg(data, ckpt, out, online_env_steps=0))
     assert first["grad_steps"] == 20 and first["env_steps"] == 0
+    # a shared run folder with a pickle payload planted beside the checkpoint: resuming must not run it
+    marker = tmp_path / "payload_ran"
+    torch.save(_Payload(marker), out / "checkpoints" / "last" / "replay.pt")
     # continue online (resume with a larger budget), as the benchmark does
     second = run(_cfg(data, ckpt, out, resume=True, online_env_steps=24))
+    assert not marker.exists()
     assert second["env_steps"] >= 24 and second["grad_steps"] > 20
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     steps = [r["grad_steps"] for r in rows if not r.get("final")]
@@ -221,9 +235,10 @@ def test_qlearn_offline_then_online_then_resume_writes_a_best_of_k_lerobot_check
     last = Path(second["checkpoint"])
     cfg = json.loads((last / "config.json").read_text())
     assert cfg["num_critics"] == 2 and cfg["num_action_candidates"] == 3 and cfg["critic_hidden_dims"] == [16, 16]
-    replay = torch.load(last.parent / "replay.pt", weights_only=False)
-    assert len(replay) > first["dataset_transitions"]  # the online transitions joined the offline ones
+    replay = load_file(last.parent / "replay.safetensors")  # tensors only: nothing runs when it is read
+    assert len(replay["action_chunk"]) > first["dataset_transitions"]  # the online transitions joined
     assert replay["action_chunk"].shape[1:] == (H, 4) and torch.isfinite(replay["action_chunk"]).all()
+    assert {"next/reward", "next/done", "next/terminated"} <= set(replay)
     # the saved policy's critics are the trained ones
     state = torch.load(last.parent / "training_state.pt", weights_only=True)
     policy = DMPOPolicy.from_pretrained(last)
@@ -231,6 +246,29 @@ def test_qlearn_offline_then_online_then_resume_writes_a_best_of_k_lerobot_check
         saved = state["loss"]["qvalue_network_params.module.mlp.0.weight"][j]
         assert torch.equal(net.mlp[0].weight, saved)
     assert (out / "curve.png").stat().st_size > 0
+
+
+class _Payload:
+    """Pickles to a call that writes ``marker``: what an attacker would plant in a shared run folder."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.write_text, (self.marker, "ran"))
+
+
+def test_qlearn_resume_with_a_damaged_replay_file_names_it(mixed, tmp_path):
+    data, ckpt = mixed
+    out = tmp_path / "mfq"
+    run(_cfg(data, ckpt, out, online_env_steps=0, offline_steps=10, eval_every=0, eval_at_start=False))
+    replay = out / "checkpoints" / "last" / "replay.safetensors"
+    replay.write_bytes(replay.read_bytes()[:100])
+    with pytest.raises(ValueError, match="replay.safetensors"):
+        run(_cfg(data, ckpt, out, resume=True, offline_steps=20))
+    replay.unlink()  # a run folder of an older version (replay.pt): refused, naming the file
+    with pytest.raises(FileNotFoundError, match="replay.safetensors is missing"):
+        run(_cfg(data, ckpt, out, resume=True, offline_steps=20))
 
 
 def test_qlearn_fql_runs_the_same_loop_and_errors_name_the_fix(mixed, tmp_path):

@@ -210,7 +210,7 @@ def test_every_algorithm_lifts_the_toy_return(tmp_path, algo):
     gen = {"dppo": {"generator": "diffusion", "diffusion_train_steps": 20, "diffusion_sampler": "ddim"},
            "fpo": {"generator": "flow_matching"}}.get(algo)
     ckpt = str(_save(tmp_path / "bc", num_inference_steps=4, **gen)) if gen else ""
-    extra = {"dppo": {"dppo_min_std": 0.3, "actor_lr": 3e-4}, "fpo": {"fpo_num_draws": 4, "actor_lr": 1e-4},
+    extra = {"dppo": {"dppo_min_std": 0.3, "actor_lr": 3e-4}, "fpo": {"fpo_num_draws": 4, "actor_lr": 3e-4},
              "gaussian": {"actor_lr": 3e-4, "target_kl": None, "gaussian_norm_steps": 256}}[algo]
     cfg = FinetuneConfig(
         checkpoint=ckpt, task="toy_reach", algo=algo, output_dir=str(tmp_path / "out"), seed=0, num_envs=8,

@@ -118,32 +118,37 @@ def test_metrics_log_both_scores_and_the_sampled_one_is_what_the_checkpoint_does
     torch.testing.assert_close(td["action"], chunk[:, :2], rtol=0, atol=1e-6)
 
 
-def test_resume_continues_from_last_checkpoint(tmp_path):
+def test_resume_continues_from_last_checkpoint(tmp_path, capsys):
     ckpt = _save_tiny_checkpoint(tmp_path / "bc" / "pretrained_model")
     out = tmp_path / "out"
     args = [f"--checkpoint={ckpt}", "--task=toy_reach", f"--output_dir={out}", "--num_envs=2",
             "--env_steps_per_batch=64", "--minibatch_size=16", "--num_epochs=1", "--eval_episodes=1",
             "--eval_every=0", "--save_every=1", "--progress=false", "--critic_warmup_iters=1",
             "--bc_schedule=linear", "--bc_coeff=0.2", "--bc_decay_iters=10"]
-    main([*args, "--total_env_steps=128"])  # two iterations
-    state = torch.load(out / "checkpoints" / "last" / "training_state.pt", weights_only=False)
+    assert main([*args, "--total_env_steps=128"]) == 0  # two iterations
+    state = torch.load(out / "checkpoints" / "last" / "training_state.pt", weights_only=True)
     assert state["iteration"] == 2 and state["env_steps"] == 128
-    with pytest.raises(FileExistsError, match="resume"):
-        main([*args, "--total_env_steps=256"])
+    capsys.readouterr()
+    assert main([*args, "--total_env_steps=256"]) == 2  # a new run over an existing one: one line, rc 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("dmpo-finetune: error:") and "--resume=true" in err[0]
     # an interrupted save leaves a partial temp folder: `last` still points at the complete one
     (out / "checkpoints" / ".tmp_000003").mkdir()
     (out / "checkpoints" / ".tmp_000003" / "partial").write_text("x")
     assert (out / "checkpoints" / "last").resolve().name == "000002"
     with open(out / "metrics.jsonl", "a") as f:  # iteration 3 was logged before the interruption
         f.write(json.dumps({"iteration": 3, "env_steps": 192, "approx_kl": 9.9}) + "\n")
-    main(["--resume=true", f"--output_dir={out}", "--total_env_steps=256"])  # saved options + override
+    # saved options + override; `yes` is a boolean to draccus, so it must resume the saved run too
+    assert main(["--resume=yes", f"--output_dir={out}", "--total_env_steps=256"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["iteration"] == 4 and summary["env_steps"] == 256
+    saved = json.loads((out / "finetune_config.json").read_text())
+    assert saved["total_env_steps"] == 256 and saved["num_envs"] == 2  # the override was written back
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows if "approx_kl" in r] == [1, 2, 3, 4]  # iteration 3 once, re-run
     assert all(r["approx_kl"] != 9.9 for r in rows if "approx_kl" in r)
     assert sum(1 for r in rows if r.get("final")) == 1
-    state2 = torch.load(out / "checkpoints" / "last" / "training_state.pt", weights_only=False)
+    state2 = torch.load(out / "checkpoints" / "last" / "training_state.pt", weights_only=True)
     # the frozen BC reference survives the resume; the BC schedule kept counting (3 actor iterations)
     bc = load_file(ckpt / "model.safetensors")
     ref = {k: v for k, v in state2["loss"].items() if k.startswith("reference_network.")}
@@ -151,6 +156,50 @@ def test_resume_continues_from_last_checkpoint(tmp_path):
     assert int(state2["loss"]["bc_schedule_step"]) == 3
     assert float(state2["loss"]["bc_coeff"]) == pytest.approx(0.2 * (1 - 3 / 10))
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000001", "000002", "000003", "000004", "last"]
+    # a later plain resume keeps the latest budget (nothing left to run), whatever the spelling
+    assert main(["--resume", "on", f"--output_dir={out}"]) == 0
+    assert json.loads((out / "summary.json").read_text())["iteration"] == 4
+
+
+def test_resume_spellings_and_a_missing_saved_config(tmp_path, capsys):
+    """Every boolean draccus accepts selects the saved options; `--resume=false` spelt any way does not."""
+    from torchrl_ext.training.cli import _where
+
+    for spelling in ("true", "True", "TRUE", "yes", "on"):
+        where = _where(FinetuneConfig, [f"--resume={spelling}", f"--output_dir={tmp_path}"])
+        assert where.resume is True and where.output_dir == str(tmp_path), spelling
+    for spelling in ("false", "no", "off"):
+        assert _where(FinetuneConfig, [f"--resume={spelling}"]).resume is False, spelling
+    assert main(["--resume=1", f"--output_dir={tmp_path}"]) == 2  # draccus reads no bool in it: refused
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "resume" in err[0] and "bool" in err[0]
+    assert main(["--resume=yes", f"--output_dir={tmp_path / 'none'}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "finetune_config.json does not exist" in err[0]
+
+
+def test_new_run_after_a_kill_before_the_first_checkpoint_keeps_no_stale_rows(tmp_path, capsys):
+    """A run killed before its first checkpoint leaves metrics rows and maybe a half-written checkpoint;
+    a new run in that folder removes them (and says so), so its metrics start at iteration 0."""
+    ckpt = _save_tiny_checkpoint(tmp_path / "bc" / "pretrained_model")
+    out = tmp_path / "out"
+    (out / "checkpoints" / ".tmp_000004").mkdir(parents=True)
+    (out / "metrics.jsonl").write_text("".join(json.dumps({"iteration": i, "env_steps": 64 * i}) + "\n"
+                                               for i in range(4)))
+    run(_cfg(ckpt, out, num_envs=2, env_steps_per_batch=64, minibatch_size=16, num_epochs=1, eval_episodes=1,
+             total_env_steps=128))
+    assert "stopped before its first checkpoint" in capsys.readouterr().err
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [0, 1, 2, 2] and rows[-1]["final"]
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000002", "last"]
+
+
+def test_a_tiny_budget_is_not_rounded_up_to_a_whole_batch(tmp_path):
+    """--total_env_steps below one batch collects about that many steps, not env_steps_per_batch."""
+    ckpt = _save_tiny_checkpoint(tmp_path / "bc" / "pretrained_model")
+    summary = run(_cfg(ckpt, tmp_path / "out", num_envs=2, env_steps_per_batch=2048, minibatch_size=16,
+                       num_epochs=1, eval_episodes=1, total_env_steps=128))
+    assert 128 <= summary["env_steps"] < 512  # before: one batch of 2048 env steps
 
 
 def test_resumed_run_repeats_the_uninterrupted_one(tmp_path):

@@ -53,10 +53,10 @@ from lerobot_dmpo.configuration_dmpo import DMPOConfig
 from lerobot_dmpo.generative.chain import Chain
 from lerobot_dmpo.modeling_dmpo import DMPOModel, DMPOPolicy
 
+from .algos import algorithms_for, get_algorithm
 from .checkpoint import load_dmpo_checkpoint
 
 __all__ = [
-    "ALGO_GENERATORS",
     "ChainActor",
     "ChainDistribution",
     "DMPOActor",
@@ -74,12 +74,6 @@ FPO_EPS_KEY = "fpo_eps"
 FPO_LOSS_KEY = "fpo_cfm_loss"
 _DETERMINISTIC = (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN, InteractionType.MEDIAN)
 
-# fine-tuning algorithm -> the generators (DMPOConfig.generator) its actor can fine-tune
-ALGO_GENERATORS: dict[str, tuple[str, ...]] = {
-    "dmpo": ("meanflow", "flow_matching"),
-    "dppo": ("diffusion",),
-    "fpo": ("flow_matching",),
-}
 
 
 class ChainDistribution(D.Distribution):
@@ -147,9 +141,9 @@ class _PolicyActor(TensorDictModuleBase):
         if not isinstance(policy, DMPOPolicy):
             raise TypeError(f"{type(self).__name__} needs a DMPOPolicy, got {type(policy).__name__}")
         cfg: DMPOConfig = policy.config
-        allowed = ALGO_GENERATORS[self.algo]
+        allowed = get_algorithm(self.algo).generators
         if cfg.generator not in allowed:
-            fits = [a for a, gens in ALGO_GENERATORS.items() if cfg.generator in gens]
+            fits = algorithms_for(cfg.generator)
             raise ValueError(
                 f"the checkpoint holds a generator={cfg.generator!r} policy but algo={self.algo!r} fine-tunes "
                 f"{' or '.join(allowed)} policies; use algo={' or '.join(map(repr, fits))} for this checkpoint"
@@ -174,8 +168,8 @@ class _PolicyActor(TensorDictModuleBase):
             raise ValueError(
                 f"observation_keys {self.observation_keys} must name the policy's {len(model_keys)} inputs {model_keys}"
             )
-        self._model_keys = model_keys
-        self._image_keys = set(cfg.image_features)
+        self.model_keys = model_keys
+        self.image_keys = set(cfg.image_features)
         self.action_key = action_key
         self.in_keys = list(self.observation_keys)
 
@@ -207,10 +201,10 @@ class _PolicyActor(TensorDictModuleBase):
         self.policy.sync_ema_from_model()
 
     # -- helpers -----------------------------------------------------------------------------
-    def _observations(self, td: TensorDictBase) -> tuple[dict[str, Tensor], torch.Size]:
+    def observations(self, td: TensorDictBase) -> tuple[dict[str, Tensor], torch.Size]:
         batch = td.batch_size
         obs = {}
-        for td_key, model_key in zip(self.observation_keys, self._model_keys, strict=True):
+        for td_key, model_key in zip(self.observation_keys, self.model_keys, strict=True):
             x = td.get(td_key, None)
             if x is None:
                 raise KeyError(
@@ -219,7 +213,7 @@ class _PolicyActor(TensorDictModuleBase):
                     "(which maps env observations to LeRobot keys) or pass observation_keys="
                 )
             x = x.reshape(-1, *x.shape[len(batch):])
-            base = 3 if model_key in self._image_keys else 1
+            base = 3 if model_key in self.image_keys else 1
             if x.ndim == base + 1 and self.n_obs_steps > 1:
                 raise ValueError(
                     f"{td_key!r} has no observation-history axis but the policy uses n_obs_steps="
@@ -245,7 +239,7 @@ class _PolicyActor(TensorDictModuleBase):
         """Write ``action`` as ``lerobot-eval`` acts with the saved checkpoint: ``e ~ N(0, I)`` (from
         ``generator``), the ``num_steps`` sampler (DDPM's own noise from ``generator`` too), the clamp,
         no exploration noise; the executed rows."""
-        obs, batch = self._observations(tensordict)
+        obs, batch = self.observations(tensordict)
         e = torch.randn((next(iter(obs.values())).shape[0], *self._chunk_shape()), generator=generator)
         chunk = self.model.generate_actions(obs, noise=e.to(self.model_device), num_steps=self.num_steps,
                                             generator=generator, **self._head())
@@ -269,7 +263,7 @@ class _PolicyActor(TensorDictModuleBase):
         obs_spec = env.observation_spec
         keys = list(obs_spec.keys(True, True))
         nb = env.batch_dims
-        for td_key, model_key in zip(self.observation_keys, self._model_keys, strict=True):
+        for td_key, model_key in zip(self.observation_keys, self.model_keys, strict=True):
             if td_key not in keys:
                 raise KeyError(
                     f"the policy reads observation {td_key!r} but the env provides {sorted(map(str, keys))}; "
@@ -277,7 +271,7 @@ class _PolicyActor(TensorDictModuleBase):
                     "pass observation_keys="
                 )
             shape = tuple(obs_spec[td_key].shape[nb:])
-            if model_key in self._image_keys:
+            if model_key in self.image_keys:
                 expected = tuple(self.config.image_features[model_key].shape)
             else:
                 expected = tuple(self.config.input_features[model_key].shape)
@@ -390,7 +384,7 @@ class ChainActor(_PolicyActor):
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs, batch = self._observations(tensordict)
+        obs, batch = self.observations(tensordict)
         cond = self.model.encode(obs)
         cond_frozen = self.frozen_model.encode(obs) if self.first_ft else None
         deterministic = interaction_type() in _DETERMINISTIC
@@ -421,7 +415,7 @@ class ChainActor(_PolicyActor):
     def get_dist(self, tensordict: TensorDictBase) -> D.Distribution:
         """Distribution of the stored action given the stored noise and chain, with gradients into the
         fine-tuned transitions only."""
-        obs, batch = self._observations(tensordict)
+        obs, batch = self.observations(tensordict)
         e = tensordict.get(self.noise_key, None)
         if e is None:
             raise KeyError(
@@ -456,7 +450,7 @@ class ChainActor(_PolicyActor):
         ``model`` defaults to this actor's network; the BC regulariser passes the frozen reference.
         Unclamped by default (the regulariser wants gradients everywhere).
         """
-        obs, _ = self._observations(tensordict)
+        obs, _ = self.observations(tensordict)
         net = self.model if model is None else model
         cond = net.encode(obs)
         head = None
@@ -551,7 +545,7 @@ class FPOActor(_PolicyActor):
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs, batch = self._observations(tensordict)
+        obs, batch = self.observations(tensordict)
         cond = self.model.encode(obs)
         deterministic = interaction_type() in _DETERMINISTIC
         chunk = self.model.chain(self.num_steps).sample(self.model.u_fn(cond), self._noise(cond, deterministic))

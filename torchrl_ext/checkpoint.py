@@ -4,19 +4,15 @@
   folder or Hub id, with LeRobot's own loaders (``from_pretrained``, ``make_pre_post_processors``).
 * :func:`save_lerobot_checkpoint`: the fine-tuned policy as a LeRobot checkpoint that
   ``lerobot-eval --policy.path=...`` and ``DMPOPolicy.from_pretrained`` load.
-* :func:`save_training_checkpoint` / :func:`load_training_state`: ``checkpoints/<iteration>/`` with
-  ``pretrained_model/`` and ``training_state.pt`` written completely before ``checkpoints/last``
-  points at it (an interrupted save never leaves a half checkpoint behind ``last``). The training
-  state holds only tensors, numbers, strings and containers and is read with
-  ``torch.load(weights_only=True)``: no code runs when a shared state file is loaded.
+
+The run folder around these checkpoints (training state, atomic ``checkpoints/last``, resume) is
+:mod:`torchrl_ext.training.run_dir`.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import pickle
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -24,13 +20,7 @@ import torch
 
 from lerobot_dmpo.modeling_dmpo import DMPOPolicy
 
-__all__ = [
-    "load_dmpo_checkpoint",
-    "load_training_state",
-    "read_config_json",
-    "save_lerobot_checkpoint",
-    "save_training_checkpoint",
-]
+__all__ = ["load_dmpo_checkpoint", "read_config_json", "save_lerobot_checkpoint"]
 
 
 def read_config_json(pretrained: str | os.PathLike) -> dict[str, Any]:
@@ -110,69 +100,3 @@ def save_lerobot_checkpoint(actor, path: str | os.PathLike) -> Path:
     if actor.postprocessor is not None:
         actor.postprocessor.save_pretrained(path)
     return path
-
-
-def save_training_checkpoint(out_dir: Path, iteration: int, actor, training_state: dict[str, Any]) -> Path:
-    """Write ``checkpoints/<iteration>`` completely, then point ``checkpoints/last`` at it."""
-    ckpt_root = Path(out_dir) / "checkpoints"
-    final = ckpt_root / f"{iteration:06d}"
-    tmp = ckpt_root / f".tmp_{iteration:06d}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    if hasattr(actor, "prepare_for_saving"):  # a checkpoint actor: a LeRobot checkpoint
-        save_lerobot_checkpoint(actor, tmp / "pretrained_model")
-    else:  # TorchRL's Gaussian baseline: its weights only (it is not a LeRobot policy)
-        from safetensors.torch import save_file
-
-        (tmp / "policy").mkdir(parents=True)
-        save_file({k: v.detach().contiguous() for k, v in actor.state_dict().items()},
-                  str(tmp / "policy" / "model.safetensors"))
-    torch.save(training_state, tmp / "training_state.pt")
-    if final.exists():  # the same iteration again (the final save after a periodic one)
-        _point_last_at(ckpt_root, tmp.name)  # `last` is a complete checkpoint at every instant
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    _point_last_at(ckpt_root, final.name)
-    return final
-
-
-def _point_last_at(ckpt_root: Path, name: str) -> None:
-    """Atomically make ``checkpoints/last`` a symlink to ``name`` (a sibling folder)."""
-    link_tmp = ckpt_root / ".last_tmp"
-    if link_tmp.is_symlink() or link_tmp.exists():
-        link_tmp.unlink()
-    os.symlink(name, link_tmp)
-    os.replace(link_tmp, ckpt_root / "last")
-
-
-def load_training_state(state_file: Path) -> dict[str, Any]:
-    """Read ``training_state.pt`` with ``weights_only=True`` (tensors and plain containers only)."""
-    try:
-        return torch.load(state_file, weights_only=True)
-    except pickle.UnpicklingError as e:
-        raise ValueError(
-            f"{state_file} holds objects other than tensors and plain containers and was refused "
-            f"(loading it could run code): {str(e).splitlines()[0]}. Only load training states this "
-            "package wrote; start a new run from the pretrained_model/ folder instead"
-        ) from e
-    except (RuntimeError, EOFError, OSError) as e:
-        raise ValueError(
-            f"cannot read {state_file} ({e}); the checkpoint is damaged: point its checkpoints/last at an "
-            "earlier checkpoints/<iteration> folder, or start a new run in another --output_dir"
-        ) from e
-
-
-def open_run_dir(output_dir: str | os.PathLike, *, resume: bool, what: str) -> tuple[Path, dict[str, Any] | None]:
-    """The ``checkpoints/last`` folder of a training run in ``output_dir`` and, with ``resume``, its
-    training state. Refuses to resume a run that does not exist and to start a new one over an existing
-    run (``what`` names the kind of run in that error, e.g. ``"fine-tuning"``)."""
-    out_dir = Path(output_dir)
-    last = out_dir / "checkpoints" / "last"
-    if resume:
-        if not last.exists():
-            raise FileNotFoundError(f"--resume=true but {last} does not exist; nothing to resume in {out_dir}")
-        return last, load_training_state(last / "training_state.pt")
-    if last.exists():
-        raise FileExistsError(f"{out_dir} already holds a {what} run; pass --resume=true to continue it or choose "
-                              "another --output_dir")
-    return last, None

@@ -84,15 +84,15 @@ def make_dmpo_critic(
     if images and not use_policy_encoder:
         raise ValueError("the policy sees images: the critic needs an image encoder (use_policy_encoder=True)")
     hist = 1 if cfg.n_obs_steps > 1 else 0
-    ndims = [(3 if k in actor._image_keys else 1) + hist for k in actor._model_keys]
+    ndims = [(3 if k in actor.image_keys else 1) + hist for k in actor.model_keys]
     if use_policy_encoder:
         encoder = copy.deepcopy(actor.model.encoder).requires_grad_(True)
-        net = _PreparedEncoder(encoder, actor._model_keys, cfg.n_obs_steps)
+        net = _PreparedEncoder(encoder, actor.model_keys, cfg.n_obs_steps)
         in_dim = actor.model.encoder.out_dim
         module = DMPOValueNetwork(ndims, in_dim, hidden_sizes=hidden_sizes, activation=activation,
-                                  encoder=net, encoder_keys=actor._model_keys)
+                                  encoder=net, encoder_keys=actor.model_keys)
     else:
-        in_dim = sum(int(cfg.input_features[k].shape[0]) * cfg.n_obs_steps for k in actor._model_keys)
+        in_dim = sum(int(cfg.input_features[k].shape[0]) * cfg.n_obs_steps for k in actor.model_keys)
         module = DMPOValueNetwork(ndims, in_dim, hidden_sizes=hidden_sizes, activation=activation)
     return ValueOperator(module, in_keys=list(actor.observation_keys), out_keys=[value_key])
 

@@ -556,7 +556,7 @@ def _check_base_env(base: EnvBase, actor) -> None:
                 f"the policy reads observation {td_key!r} but the env provides {sorted(map(str, keys))}; "
                 "the checkpoint was trained on other inputs (state vs pixels, camera names) than this task gives"
             )
-        model_key = actor._model_keys[actor.observation_keys.index(td_key)]
+        model_key = actor.model_keys[actor.observation_keys.index(td_key)]
         expected = tuple(actor.config.input_features[model_key].shape)
         shape = tuple(base.observation_spec[td_key].shape[nb:])
         if shape != expected:

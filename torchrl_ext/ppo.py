@@ -1,4 +1,4 @@
-"""One PPO iteration and the held-out evaluation, shared by ``dmpo-finetune``, the CleanRL-style example
+"""One PPO iteration, shared by ``dmpo-finetune``, the CleanRL-style example
 and the benchmarks (every algorithm: DMPO, DPPO, FPO, TorchRL's Gaussian PPO).
 
 :func:`ppo_update` takes a collected batch whose advantages are already computed (GAE), and runs
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["NonFiniteBatchError", "PPOUpdateConfig", "check_finite", "episode_stats", "evaluate", "ppo_update"]
+__all__ = ["NonFiniteBatchError", "PPOUpdateConfig", "check_finite", "episode_stats", "ppo_update"]
 
 LOGGED = ("approx_kl", "kl_approx", "clip_fraction", "explained_variance", "loss_critic", "loss_objective",
           "loss_bc", "bc_mse", "entropy", "ESS", "cfm_loss")
@@ -106,39 +106,3 @@ def episode_stats(data: TensorDictBase) -> dict[str, float]:
         "train_success": float(data["next", "is_success"].squeeze(-1)[done].float().mean()),
         "train_episodes": int(done.sum()),
     }
-
-
-@torch.no_grad()
-def evaluate(actor, env, num_episodes: int, seed: int) -> dict[str, float]:
-    """Evaluate the actor on an unbatched env, episode ``i`` on env seed ``seed + i``:
-
-    * ``eval_success`` / ``eval_return``: deterministic (a checkpoint actor: ``e = 0`` and no
-      exploration noise; any other TorchRL actor: its deterministic action, e.g. a Gaussian's mean);
-    * for a checkpoint actor (DMPO, DPPO, FPO) also ``eval_sampled_success`` / ``eval_sampled_return``:
-      as ``lerobot-eval`` runs the saved checkpoint, ``e ~ N(0, I)`` (seeded per episode from its own
-      generator, so the training RNG stream does not depend on how often one evaluates) and no
-      exploration noise.
-    """
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    from .actors import SampledNoisePolicy, _PolicyActor
-
-    out: dict[str, float] = {}
-    modes = (("eval", False), ("eval_sampled", True)) if isinstance(actor, _PolicyActor) else (("eval", False),)
-    for prefix, sampled in modes:
-        successes, returns, lengths = [], [], []
-        for i in range(num_episodes):
-            env.set_seed(seed + i)
-            if sampled:
-                policy = SampledNoisePolicy(actor, torch.Generator().manual_seed(seed + i))
-                ro = env.rollout(100_000, policy, break_when_any_done=True)
-            else:
-                with set_exploration_type(ExplorationType.DETERMINISTIC):
-                    ro = env.rollout(100_000, actor, break_when_any_done=True)
-            successes.append(bool(ro["next", "is_success"].any()))
-            returns.append(float(ro["next", "reward"].sum()))
-            lengths.append(int(ro.shape[-1]))
-        out[f"{prefix}_success"] = sum(successes) / len(successes)
-        out[f"{prefix}_return"] = sum(returns) / len(returns)
-        out[f"{prefix}_decisions"] = sum(lengths) / len(lengths)
-    return out

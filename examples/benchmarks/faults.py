@@ -199,7 +199,7 @@ def _load_for_finetune(path: Path) -> str:
 
 
 def _load_training_state(path: Path) -> str:
-    from torchrl_ext.checkpoint import load_training_state
+    from torchrl_ext.training import load_training_state
 
     load_training_state(path / "training_state.pt")
     return "loaded"

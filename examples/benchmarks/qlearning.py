@@ -152,11 +152,11 @@ def latency(ckpts: dict[str, tuple[str, int]], fql_run: Path | None, cfg_src: st
         out[name] = 1000 * (time.perf_counter() - t0) / reps
     if fql_run is not None:
         from torchrl_ext.actors import DMPOActor
-        from torchrl_ext.qlearn import QLearnConfig, _fql_parts
+        from torchrl_ext.qlearn import QLearnConfig, make_fql_parts
 
         actor = DMPOActor.from_pretrained(cfg_src, num_steps=1)
         cfg = QLearnConfig(**{k: v for k, v in json.loads((fql_run / "qlearn_config.json").read_text()).items()})
-        _, acting, _ = _fql_parts(cfg, actor)
+        _, acting, _ = make_fql_parts(cfg, actor)
         from tensordict import TensorDict
 
         d = actor.config.input_features["observation.state"].shape[0]

@@ -128,7 +128,7 @@ class FPOLoss(ClipPPOLoss):
         ctx = (self.actor_network_params.to_module(actor, preserve_module_state=False) if self.functional
                else contextlib.nullcontext())
         with ctx:
-            obs, batch = actor._observations(tensordict)
+            obs, batch = actor.observations(tensordict)
             d = tau.shape[-1]
             new = actor.cfm_losses(obs, chunk.reshape(-1, *chunk.shape[len(batch):]), tau.reshape(-1, d),
                                    eps.reshape(-1, d, *eps.shape[len(batch) + 1:])).reshape(*batch, d)

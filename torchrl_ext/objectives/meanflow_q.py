@@ -228,7 +228,7 @@ class MeanFlowQLoss(LossModule):
         stuck at the boundary)."""
         actor = self.actor_network
         with self.actor_network_params.to_module(actor):
-            obs, _ = actor._observations(obs_td)
+            obs, _ = actor.observations(obs_td)
             net = actor.model if model is None else model
             z = actor.chain().mean_path(net.u_fn(net.encode(obs)), noise)
         clamped = z.clamp(-actor.clip, actor.clip)
@@ -273,7 +273,7 @@ class MeanFlowQLoss(LossModule):
             raise KeyError(f"MeanFlowQLoss needs the dataset action chunk {self.tensor_keys.chunk!r} "
                            f"(horizon={actor.horizon} rows) for the MeanFlow identity loss")
         with self.actor_network_params.to_module(actor):
-            obs, _ = actor._observations(tensordict)
+            obs, _ = actor.observations(tensordict)
             loss, info = actor.model.compute_loss({**obs, "action": chunk.reshape(-1, actor.horizon, actor.action_dim)})
         return loss, info
 
