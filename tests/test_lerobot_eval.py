@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import copy
 import json
+import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -108,15 +110,16 @@ def test_eval_gymnasium_robotics_fetch_acts_best_of_k_with_the_critics_of_dmpo_q
 
 @pytest.mark.slow  # a third tiny checkpoint (~40 s on a busy 2-core machine)
 def test_diffusion_generator_trains_and_evaluates_through_the_clis(tmp_path):
-    """``lerobot-train --policy.generator=diffusion`` then ``lerobot-eval`` with DDIM-10 and DDPM-20."""
+    """``lerobot-train --policy.generator=diffusion`` then ``lerobot-eval`` with the generator's default
+    sampling (DDPM-10, no flag) and DDIM-20."""
     record_dataset("FetchPickAndPlace-v4", tmp_path / "fetch", 2, seed=0, progress=False)
     ckpt = _train(tmp_path / "fetch", tmp_path / "train", (
-        "--policy.generator=diffusion", "--policy.diffusion_train_steps=20", "--policy.num_inference_steps=10"))
+        "--policy.generator=diffusion", "--policy.diffusion_train_steps=20"))
     cfg = json.loads((ckpt / "config.json").read_text())
-    assert cfg["generator"] == "diffusion" and cfg["diffusion_sampler"] == "ddim"
+    assert cfg["generator"] == "diffusion" and cfg["num_inference_steps"] == 10 and cfg["diffusion_sampler"] == "ddpm"
     env = ["--env.type=gymnasium_robotics", "--env.task=FetchPickAndPlace-v4", "--env.episode_length=10"]
-    _eval(ckpt, tmp_path / "eval_ddim", env)
-    _eval(ckpt, tmp_path / "eval_ddpm", [*env, "--policy.diffusion_sampler=ddpm", "--policy.num_inference_steps=20"])
+    _eval(ckpt, tmp_path / "eval_default", env)
+    _eval(ckpt, tmp_path / "eval_ddim", [*env, "--policy.diffusion_sampler=ddim", "--policy.num_inference_steps=20"])
 
 
 def test_eval_with_camera_images(tmp_path):
@@ -154,6 +157,43 @@ def test_mismatched_policy_fails_early_with_a_clear_error(fetch_ckpt, tmp_path):
     # LeRobot 0.7's own checkpoint check (keys, vector shapes, action size) stops it before the policy loads
     assert "observation.state" in err and "(28,)" in err and "(42,)" in err, err[-3000:]
     assert "size mismatch" not in err and "must match the size" not in err  # not a crash deep inside
+
+
+def test_damaged_checkpoint_config_is_one_line_naming_the_file(fetch_ckpt, tmp_path):
+    """A copied checkpoint whose config.json was cut short: lerobot-eval stops before LeRobot's loader (a
+    traceback through draccus that names no file) with one line naming the file."""
+    ckpt = tmp_path / "pretrained_model"
+    shutil.copytree(fetch_ckpt, ckpt)
+    text = (ckpt / "config.json").read_text()
+    (ckpt / "config.json").write_text(text[: len(text) // 2])
+    proc = subprocess.run([
+        str(VENV_BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--env.type=gymnasium_robotics",
+        "--env.task=FetchPickAndPlace-v4", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu",
+        f"--output_dir={tmp_path / 'eval'}",
+    ], env=TEST_ENV, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"lerobot-eval: error: {ckpt / 'config.json'} is not valid JSON (") and \
+        "the checkpoint is damaged" in last, proc.stderr[-3000:]
+    assert not (tmp_path / "eval").exists()
+
+
+def test_policy_path_checked_when_the_env_config_is_parsed(tmp_path, monkeypatch):
+    """The check runs where LeRobot's CLIs parse ``--env.*`` (before ``--policy.path`` is loaded); without
+    ``--policy.path`` (in-process use) or for a Hub id it does nothing."""
+    monkeypatch.setattr(sys, "argv", ["lerobot-eval", f"--policy.path={tmp_path}", "--env.type=gymnasium_robotics"])
+    with pytest.raises(SystemExit, match=rf"^lerobot-eval: error: {tmp_path} has no config.json"):
+        GymRoboticsEnvConfig(task="FetchReach-v4")
+    (tmp_path / "config.json").write_text("[1, 2]")
+    with pytest.raises(SystemExit, match=r"config.json is not a JSON object"):
+        GymRoboticsEnvConfig(task="FetchReach-v4")
+    (tmp_path / "config.json").write_text('{"type": "dmpo"}')
+    assert GymRoboticsEnvConfig(task="FetchReach-v4").task == "FetchReach-v4"
+    monkeypatch.setattr(sys, "argv", ["lerobot-eval", "--policy.path=someone/some_policy"])
+    assert GymRoboticsEnvConfig(task="FetchReach-v4").task == "FetchReach-v4"
+    monkeypatch.setattr(sys, "argv", ["pytest"])
+    assert GymRoboticsEnvConfig(task="FetchReach-v4").task == "FetchReach-v4"
 
 
 # ---------------------------------------------------------------------------------------------

@@ -6,6 +6,7 @@ import dataclasses
 import json
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -37,6 +38,26 @@ def _data_frame(root: Path) -> pd.DataFrame:
 
 def _leftovers(root: Path) -> list[Path]:
     return sorted(root.parent.glob(f".{root.name}.recording-*"))
+
+
+def _recording_has_data(root: Path) -> bool:
+    """A recording of ``root`` is under way and has saved an episode (a parquet file)."""
+    return any(next(tmp.rglob("*.parquet"), None) for tmp in _leftovers(root))
+
+
+def _start_recording(root: Path) -> subprocess.Popen:
+    cmd = [str(VENV_BIN / "dmpo-record"), f"--task={TASK}", f"--root={root}", "--n_episodes=100000",
+           "--progress=false"]
+    return subprocess.Popen(cmd, env=TEST_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for_data(procs: dict[Path, subprocess.Popen], timeout: float = 120) -> None:
+    deadline = time.monotonic() + timeout
+    while not all(_recording_has_data(root) for root in procs):
+        for proc in procs.values():
+            assert proc.poll() is None, proc.communicate()[1][-3000:]
+        assert time.monotonic() < deadline, "recording never started"
+        time.sleep(0.2)
 
 
 @pytest.fixture(scope="module")
@@ -221,7 +242,7 @@ def test_ctrl_c_of_the_cli_leaves_no_dataset(tmp_path):
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 120
-        while not list((_leftovers(root)[0] / "data").rglob("*.parquet") if _leftovers(root) else []):
+        while not _recording_has_data(root):
             assert proc.poll() is None, proc.communicate()[1][-3000:]
             assert time.monotonic() < deadline, "recording never started"
             time.sleep(0.2)
@@ -269,3 +290,105 @@ def test_mixed_quality_bad_input_names_the_field(tmp_path, capsys):
     assert main([f"--task={TASK}", f"--root={tmp_path / 'z'}", "--reward=dense"]) == 2
     assert "--reward" in capsys.readouterr().err
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+# A recording process at the point where kill -9 leaves the most behind: it has claimed its work folder (the
+# owner file dmpo-record writes first) and written data. It runs the module's own code without the simulator,
+# so it starts in about a second instead of the tens of seconds of the console script's imports.
+_CLAIM_AND_WAIT = """
+import sys, time
+from pathlib import Path
+from lerobot_dmpo.envs.record import _claim_work_dir
+work = _claim_work_dir(Path(sys.argv[1]))
+(work / "dataset" / "data").mkdir(parents=True)
+(work / "dataset" / "data" / "file-000.parquet").write_bytes(bytes(200_000))
+time.sleep(600)
+"""
+
+
+def test_sigterm_cleans_up_and_a_run_after_kill_9_removes_only_the_dead_recording(tmp_path, capsys):
+    """Two recordings in one folder: ``kill -9`` of one leaves its hidden folder; the next run there removes
+    it (its process is gone) and keeps the other's (a real ``dmpo-record``, alive, still recording) and a
+    folder whose owner it cannot know (written by an earlier version); SIGTERM of the live one then ends it
+    like Ctrl-C: one line, rc 143, nothing left."""
+    parent = tmp_path / "data"
+    parent.mkdir()
+    unknown = parent / ".old.recording-0123abcd"  # an earlier version's folder: no owner recorded
+    (unknown / "meta").mkdir(parents=True)
+    (unknown / "meta" / "info.json").write_text("{}" + " " * 2046)
+    killed_root, live_root = parent / "killed", parent / "live"
+    procs = {live_root: _start_recording(live_root),
+             killed_root: subprocess.Popen([sys.executable, "-c", _CLAIM_AND_WAIT, str(killed_root)], env=TEST_ENV,
+                                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)}
+    try:
+        _wait_for_data(procs)
+        procs[killed_root].kill()
+        assert procs[killed_root].wait(timeout=30) == -signal.SIGKILL
+        (stale,) = _leftovers(killed_root)
+        (live,) = _leftovers(live_root)
+        owner = json.loads((live / record_mod.OWNER_NAME).read_text())  # what the real recorder wrote first
+        assert owner["pid"] == procs[live_root].pid and owner["root"] == str(live_root)
+        stale_kb = sum(f.stat().st_size for f in stale.rglob("*") if f.is_file()) / 1024
+        assert stale_kb > 195
+
+        assert main([f"--task={TASK}", f"--root={parent / 'next'}", "--n_episodes=1", "--progress=false"]) == 0
+        err = capsys.readouterr().err
+        removed = [line for line in err.splitlines() if "removed" in line]
+        assert removed == [f"dmpo-record: removed {stale} ({stale_kb:.0f} KB), left by a killed recording "
+                           f"(process {procs[killed_root].pid} is gone)"], err
+        assert not stale.exists()
+        kept = [line for line in err.splitlines() if "owner is unknown" in line]
+        assert len(kept) == 1 and str(unknown) in kept[0] and "delete" in kept[0], err
+        assert unknown.is_dir() and live.is_dir() and str(live) not in err  # the live recording is untouched
+        assert procs[live_root].poll() is None and _recording_has_data(live_root)
+        assert (parent / "next" / "meta" / SIDECAR_NAME).is_file() and not _leftovers(parent / "next")
+
+        procs[live_root].send_signal(signal.SIGTERM)
+        _, live_err = procs[live_root].communicate(timeout=60)
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+    assert procs[live_root].returncode == 143, live_err[-3000:]
+    assert live_err.strip().splitlines()[-1] == "dmpo-record: terminated (SIGTERM); no dataset was written"
+    assert "Traceback" not in live_err
+    assert not live_root.exists() and not _leftovers(live_root) and not live.exists()
+
+
+def test_stale_work_folders_are_removed_only_when_their_owner_is_provably_gone(tmp_path, capsys):
+    """The owner checks one by one (in-process, no simulator): only a folder whose process is checkably
+    gone is removed; a live owner's, another machine's or container's, or an unreadable one's are kept."""
+    import socket
+
+    here = json.loads((record_mod._claim_work_dir(tmp_path / "probe") / record_mod.OWNER_NAME).read_text())
+    gone = subprocess.Popen(["true"])
+    gone.wait()  # a real pid whose process has exited (and been reaped)
+    cases = {
+        "live": {**here},  # this test process
+        "gone": {**here, "pid": gone.pid, "start": None},
+        "reused": {**here, "start": str(int(here["start"]) + 1)},  # this pid, but a process started at another time
+        "other_host": {**here, "pid": gone.pid, "host": socket.gethostname() + "-other"},
+        "other_boot": {**here, "pid": gone.pid, "boot_id": "0" * 32},
+        "other_container": {**here, "pid": gone.pid, "pid_ns": "pid:[1]"},
+        "damaged": None,
+    }
+    for name, owner in cases.items():
+        work = tmp_path / f".{name}.recording-00000000"
+        (work / "dataset").mkdir(parents=True)
+        (work / "dataset" / "blob").write_bytes(bytes(10_240))
+        (work / record_mod.OWNER_NAME).write_text(json.dumps(owner) if owner else "{not json")
+    record_mod._clean_stale_recordings(tmp_path)
+    err = capsys.readouterr().err.strip().splitlines()
+    left = sorted(p.name.split(".")[1] for p in tmp_path.glob(".*.recording-*"))
+    assert left == ["damaged", "live", "other_boot", "other_container", "other_host", "probe"]
+    assert [line for line in err if "removed" in line] == [
+        f"dmpo-record: removed {tmp_path}/.gone.recording-00000000 (10 KB), left by a killed recording "
+        f"(process {gone.pid} is gone)",
+        f"dmpo-record: removed {tmp_path}/.reused.recording-00000000 (10 KB), left by a killed recording "
+        f"(process {here['pid']} is gone (its id now belongs to another process))"]
+    (kept,) = [line for line in err if "owner is unknown" in line]
+    assert kept.startswith("dmpo-record: kept 4 folder(s)")
+    for name, why in (("damaged", "no owner recorded"), ("other_boot", "recorded before a restart or on another machine"),
+                      ("other_container", "recorded in another container"), ("other_host", "recorded on host")):
+        assert f".{name}.recording-00000000 ({why}" in kept, kept
+    assert len(err) == 3, err

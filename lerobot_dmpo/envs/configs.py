@@ -1,6 +1,7 @@
 """LeRobot ``EnvConfig``\\ s for the package's tasks: ``--env.type=maniskill`` and ``--env.type=gymnasium_robotics``.
 
-Importing :mod:`lerobot_dmpo` registers them, so with this package installed::
+Importing this module registers them (LeRobot's plugin import of ``lerobot_policy_dmpo`` does), so with this
+package installed::
 
     lerobot-eval --policy.path=CKPT --env.type=maniskill --env.task=PickCube-v1 --eval.n_episodes=50
     lerobot-eval --policy.path=CKPT --env.type=gymnasium_robotics --env.task=FetchPickAndPlace-v4
@@ -17,6 +18,10 @@ refuses an observation that lacks a policy input or has another shape, with a
 observation (any env, any caller of the preprocessor). For any policy, before an env is built,
 :meth:`TaskEnvConfig.check_policy_features` compares every input and output feature (action size
 included) with what this env provides, with hints that know the env's flags.
+
+Damaged checkpoint: with ``--policy.path=DIR`` on the command line, parsing ``--env.type=maniskill`` or
+``gymnasium_robotics`` first checks ``DIR/config.json`` and stops with one line naming it when it is missing or
+not valid JSON (LeRobot's own loader, which runs after the env config is parsed, fails with a traceback).
 """
 
 from __future__ import annotations
@@ -76,6 +81,7 @@ class TaskEnvConfig(EnvConfig):
     features_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        _check_policy_path_arg()
         if self.task is None:
             raise ValueError(f"--env.task is required for --env.type={self.suite}; known tasks: "
                              f"{', '.join(list_tasks(self.suite))}")
@@ -218,6 +224,45 @@ class TaskEnvConfig(EnvConfig):
         return (f"The policy was trained on a different task or state layout: evaluate it on its own task"
                 f"{_fitting_tasks(policy_cfg)}, or retrain it on data recorded from {spec.name} "
                 f"(dmpo-record --task={spec.name}).")
+
+
+def _check_policy_path_arg() -> None:
+    """Under a LeRobot CLI (``lerobot-eval``, ``lerobot-train``) given ``--policy.path=DIR``: exit with one line
+    naming ``DIR/config.json`` when it is missing, unreadable or not a JSON object.
+
+    LeRobot parses ``--env.*`` (this config) before it loads ``--policy.path``, and its loader fails on a
+    damaged ``config.json`` with a traceback through draccus that names no file. This check runs first, with
+    the same path LeRobot reads (``lerobot.configs.parser.get_path_arg``, the command line or a
+    ``--config_path`` file); without ``--policy.path`` (an env config built in Python) or for a Hub id it
+    does nothing. ``SystemExit`` rather than ``ValueError``: draccus turns the latter into a traceback."""
+    import json  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415
+
+    from lerobot.configs import parser  # noqa: PLC0415
+
+    try:
+        arg = parser.get_path_arg("policy")
+    except Exception:  # noqa: BLE001  (an unparsable command line is LeRobot's to report)
+        return
+    if not arg or not Path(arg).expanduser().is_dir():
+        return  # no checkpoint folder: a Hub id, or a missing path LeRobot reports itself
+    prog = Path(sys.argv[0]).name or "lerobot"
+    folder = Path(arg).expanduser()
+    cfg_file = folder / "config.json"
+    if not cfg_file.is_file():
+        raise SystemExit(f"{prog}: error: {folder} has no config.json: --policy.path takes a LeRobot "
+                         "`pretrained_model/` folder (e.g. OUTPUT_DIR/checkpoints/last/pretrained_model) or a Hub id")
+    try:
+        data = json.loads(cfg_file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        what = "cannot be read" if isinstance(e, OSError) else "is not valid JSON"
+        raise SystemExit(f"{prog}: error: {cfg_file} {what} ({e}); the checkpoint is damaged: copy it again "
+                         "or pass another --policy.path (e.g. an earlier OUTPUT_DIR/checkpoints/<step>/pretrained_model)"
+                         ) from None
+    if not isinstance(data, dict):
+        raise SystemExit(f"{prog}: error: {cfg_file} is not a JSON object (it holds a {type(data).__name__}); "
+                         "the checkpoint is damaged: copy it again or pass another --policy.path")
 
 
 def _fitting_tasks(policy_cfg: PreTrainedConfig) -> str:

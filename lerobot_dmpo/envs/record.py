@@ -35,8 +35,13 @@ stores MP4 instead. ``meta/dmpo_record.json`` records the arguments, the strateg
 episode the env seed, strategy, length, success and whether it was kept.
 
 Safety: ``root`` must not exist (never overwritten). Recording goes to a hidden sibling directory
-that is renamed to ``root`` only after ``finalize()`` succeeded, so an interrupted or failed run
-leaves nothing at ``root`` that could load as a truncated dataset.
+``.<name>.recording-<id>/dataset`` that is renamed to ``root`` only after ``finalize()`` succeeded, so an
+interrupted or failed run leaves nothing at ``root`` that could load as a truncated dataset. An exception,
+Ctrl-C (exit status 130) or, in ``dmpo-record``, SIGTERM / SIGHUP (143 / 129) removes the hidden directory.
+After ``kill -9`` (nothing can run) it stays; its ``dmpo_record_owner.json`` (pid, process start time, host,
+boot id) lets the next recording into the same parent directory tell it from a live one: it removes the
+folders of recordings whose process is gone, leaves live ones alone, and names in one line those whose
+owner it cannot check (another host or container, before a restart, an earlier version).
 """
 
 from __future__ import annotations
@@ -57,6 +62,7 @@ import numpy as np
 from .tasks import OBS_TYPES, TaskSpec, get_task, list_tasks
 
 SIDECAR_NAME = "dmpo_record.json"  # under <root>/meta/
+OWNER_NAME = "dmpo_record_owner.json"  # in the hidden work folder of a recording: its process
 QUALITIES = ("expert", "noisy", "random")  # who plays an episode of a mixed-quality dataset
 REWARDS = ("env", "sparse")
 
@@ -267,7 +273,8 @@ def record_dataset(
     strategies = tuple(expert.strategies)
 
     root.parent.mkdir(parents=True, exist_ok=True)
-    tmp_root = root.parent / f".{root.name}.recording-{uuid.uuid4().hex[:8]}"
+    _clean_stale_recordings(root.parent)
+    work_dir: Path | None = None  # .<name>.recording-<id>/: the owner file, and the dataset being written
     env = None
     dataset = None
     episodes: list[EpisodeRecord] = []
@@ -275,6 +282,8 @@ def record_dataset(
     start = time.perf_counter()
     total_steps = 0
     try:
+        work_dir = _claim_work_dir(root)
+        tmp_root = work_dir / "dataset"
         env = spec.make_env(obs_type=obs_type, image_size=image_size, render_mode=None,
                             max_episode_steps=max_episode_steps)
         horizon = int(env._max_episode_steps)
@@ -370,13 +379,15 @@ def record_dataset(
             raise FileExistsError(f"dataset root {root} was created by someone else during recording; "
                                   f"nothing was written there (pick a new --root)")
         os.rename(tmp_root, root)
+        shutil.rmtree(work_dir, ignore_errors=True)  # only the owner file is left there
     except BaseException:
         if dataset is not None:
             try:
                 dataset.finalize()  # release writers / image threads before deleting their files
             except Exception:  # noqa: BLE001, S110  (the original error matters, not this one)
                 pass
-        shutil.rmtree(tmp_root, ignore_errors=True)
+        if work_dir is not None:
+            shutil.rmtree(work_dir, ignore_errors=True)
         raise
     finally:
         if env is not None:
@@ -386,6 +397,122 @@ def record_dataset(
     if progress:
         print(report.summary())
     return report
+
+
+# ---------------------------------------------------------------------- work folders of killed recordings
+def _proc_stat(pid: int) -> tuple[str, str] | None:
+    """``(state, start time in clock ticks since boot)`` of process ``pid`` from Linux ``/proc``, or None."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(")") + 2:].split()  # after "pid (comm) ": field 3 (state) onwards
+    return fields[0], fields[19]  # fields 3 and 22
+
+
+def _boot_id() -> str:
+    """This boot of this (Linux) machine; shared by the containers on it."""
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        return ""
+
+
+def _pid_namespace() -> str:
+    """The pid namespace of this process (a container has its own; pids only mean something inside one)."""
+    try:
+        return os.readlink("/proc/self/ns/pid")
+    except OSError:
+        return ""
+
+
+def _claim_work_dir(root: Path) -> Path:
+    """Create ``.<root name>.recording-<id>/`` beside ``root`` with an owner file (pid, its start time, host,
+    boot id) that lets a later run tell a killed recording's folder from a live one."""
+    import socket  # noqa: PLC0415
+
+    work = root.parent / f".{root.name}.recording-{uuid.uuid4().hex[:8]}"
+    work.mkdir()
+    stat = _proc_stat(os.getpid())
+    owner = {"pid": os.getpid(), "start": stat[1] if stat else None, "host": socket.gethostname(),
+             "boot_id": _boot_id(), "pid_ns": _pid_namespace(), "root": str(root),
+             "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    try:
+        (work / OWNER_NAME).write_text(json.dumps(owner) + "\n")
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return work
+
+
+def _owner_state(work: Path) -> tuple[str, str]:
+    """Whether the recording that owns ``work`` is ``"live"``, ``"dead"`` or ``"unknown"``, and why.
+
+    ``"dead"`` only when its process can be checked: same host, same boot, same pid namespace, and the pid
+    is gone, a zombie, or now another process (a different start time). Anything else that is not provably
+    live is ``"unknown"`` (kept): a folder on a shared disk may belong to a recording elsewhere."""
+    import socket  # noqa: PLC0415
+
+    try:
+        owner = json.loads((work / OWNER_NAME).read_text())
+        pid = int(owner["pid"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return "unknown", "no owner recorded"
+    if pid <= 0:
+        return "unknown", "no owner recorded"
+    if owner.get("host") != socket.gethostname():
+        return "unknown", f"recorded on host {owner.get('host')}"
+    if owner.get("boot_id", "") != _boot_id():
+        return "unknown", "recorded before a restart or on another machine"
+    if owner.get("pid_ns", "") != _pid_namespace():
+        return "unknown", "recorded in another container"
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return "dead", f"process {pid} is gone"
+    except PermissionError:
+        pass  # alive, another user's
+    except OSError:
+        return "unknown", f"process {pid} cannot be checked"
+    stat = _proc_stat(pid)
+    if stat is not None and stat[0] == "Z":
+        return "dead", f"process {pid} is gone"
+    if stat is not None and owner.get("start") is not None and stat[1] != owner["start"]:
+        return "dead", f"process {pid} is gone (its id now belongs to another process)"
+    return "live", f"process {pid} is recording"
+
+
+def _size_kb(path: Path) -> float:
+    total = 0
+    for f in path.rglob("*"):
+        try:
+            total += f.stat().st_size if f.is_file() else 0
+        except OSError:
+            pass
+    return total / 1024
+
+
+def _clean_stale_recordings(parent: Path) -> None:
+    """Remove the work folders (``.<name>.recording-<id>``) in ``parent`` whose recording was killed
+    (``kill -9``, a crash: its process is gone), one line each on stderr; folders of live recordings are
+    left alone, and those whose owner cannot be checked (another host or container, before a restart, an
+    earlier version) are kept and named in one line."""
+    unknown = []
+    for work in sorted(parent.glob(".*.recording-*")):
+        if not work.is_dir():
+            continue
+        state, why = _owner_state(work)
+        if state == "dead":
+            kb = _size_kb(work)
+            shutil.rmtree(work, ignore_errors=True)
+            if not work.exists():
+                print(f"dmpo-record: removed {work} ({kb:.0f} KB), left by a killed recording ({why})",
+                      file=sys.stderr)
+        elif state == "unknown":
+            unknown.append(f"{work} ({why}, {_size_kb(work):.0f} KB)")
+    if unknown:
+        print(f"dmpo-record: kept {len(unknown)} folder(s) of interrupted recordings whose owner is unknown: "
+              f"{', '.join(unknown)}; delete them if no dmpo-record is writing there", file=sys.stderr)
 
 
 def _hf_progress_bars(enable: bool) -> bool:
@@ -476,6 +603,55 @@ class RecordConfig:
             parse_quality_mix(self.quality_mix, self.n_episodes)
 
 
+class Terminated(BaseException):
+    """SIGTERM or SIGHUP during ``dmpo-record``: raised in the main thread like KeyboardInterrupt for
+    Ctrl-C, so that the recording is cleaned up the same way (exit status 128 + signal number)."""
+
+    def __init__(self, signum: int) -> None:
+        import signal  # noqa: PLC0415
+
+        super().__init__(signum)
+        self.signum = signum
+        self.name = signal.Signals(signum).name
+
+
+def _on_termination(signum, frame) -> None:
+    import signal  # noqa: PLC0415
+
+    signal.signal(signum, signal.SIG_IGN)  # a repeated signal must not interrupt the cleanup
+    raise Terminated(signum)
+
+
+def _raise_on_termination() -> dict:
+    """Turn SIGTERM and SIGHUP into :class:`Terminated` (main thread only; an ignored one, e.g. SIGHUP under
+    nohup, stays ignored). Returns the previous handlers for :func:`_restore_handlers`."""
+    import signal  # noqa: PLC0415
+    import threading  # noqa: PLC0415
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    previous = {}
+    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if sig is not None and signal.getsignal(sig) is not signal.SIG_IGN:
+            previous[sig] = signal.signal(sig, _on_termination)
+    return previous
+
+
+def _restore_handlers(previous: dict) -> None:
+    import signal  # noqa: PLC0415
+
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
+
+
+def _written(root: str, root_existed: bool) -> str:
+    """The end of the message after an interruption: whether the dataset had made it to ``root`` (the
+    signal came after the final rename)."""
+    path = Path(root).expanduser().absolute()
+    done = not root_existed and (path / "meta" / SIDECAR_NAME).is_file()
+    return f"the dataset had been written to {path}" if done else "no dataset was written"
+
+
 # the argparse spellings of earlier versions, still accepted
 _LEGACY_FLAGS = {"--only-success": "--only_success=true", "--video": "--use_videos=true",
                  "--no-progress": "--progress=false", "--list-tasks": "--list_tasks=true"}
@@ -513,6 +689,8 @@ def main(argv: list[str] | None = None) -> int:
         print("dmpo-record: error: --task and --root are required (--list_tasks=true lists the task names)",
               file=sys.stderr)
         return 2
+    root_existed = Path(cfg.root).expanduser().exists()  # (then record_dataset refuses it)
+    handlers = _raise_on_termination()
     try:
         report = record_dataset(
             cfg.task, cfg.root, cfg.n_episodes, seed=cfg.seed, obs_type=cfg.obs_type,
@@ -524,8 +702,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dmpo-record: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("dmpo-record: interrupted; no dataset was written", file=sys.stderr)
+        print(f"dmpo-record: interrupted; {_written(cfg.root, root_existed)}", file=sys.stderr)
         return 130
+    except Terminated as e:
+        print(f"dmpo-record: terminated ({e.name}); {_written(cfg.root, root_existed)}", file=sys.stderr)
+        return 128 + e.signum
+    finally:
+        _restore_handlers(handlers)
     if not cfg.progress:  # with the bar on, record_dataset printed it already
         print(report.summary())
     return 0
