@@ -27,9 +27,15 @@ from lerobot.processor.factory import make_default_policy_processor_steps, make_
 from lerobot.utils.constants import OBS_IMAGES
 
 from .configuration_dmpo import DMPOConfig
+from .hub import install_model_card_section
 
 __all__ = ["DMPOInputCheckStep", "FeatureMismatchError", "check_dataset_stats", "check_saved_processors",
            "make_dmpo_pre_post_processors"]
+
+# A dmpo checkpoint LeRobot publishes always carries these processors, so wherever they can be built (the
+# plugin import, LeRobot's processor factory, torchrl_ext) the Hub card gets the dmpo section
+# (lerobot_dmpo.hub); importing lerobot_dmpo alone stays cheap.
+install_model_card_section()
 
 
 class FeatureMismatchError(ValueError):

@@ -55,7 +55,7 @@ def _train_cfg(policy_cfg, dataset_root: Path):
 def test_pushed_dmpo_checkpoint_carries_install_line_and_commands(tmp_path, hub):
     from lerobot.common.train_utils import publish_trained_model
 
-    import lerobot_dmpo  # noqa: F401  (the plugin import installs the card section)
+    import lerobot_policy_dmpo  # noqa: F401  (the plugin import installs the card section)
 
     root = tmp_path / "pick"
     (root / "meta").mkdir(parents=True)
@@ -82,7 +82,7 @@ def test_card_without_a_recorded_task_has_placeholders_and_other_policies_are_un
     from lerobot.common.train_utils import generate_model_card
     from lerobot.policies.act.configuration_act import ACTConfig
 
-    import lerobot_dmpo  # noqa: F401
+    import lerobot_policy_dmpo  # noqa: F401
 
     policy, _, _ = tiny_dmpo_policy(4, 2, repo_id="someone/dmpo_x", generator="diffusion",
                                     num_inference_steps=10)
