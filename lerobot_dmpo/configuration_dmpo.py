@@ -15,6 +15,9 @@ from .nn.encoders import VIT_STEMS, check_stem_patch_size
 
 DISPERSIVE_LAYERS = ("obs_embedding", "early", "mid", "late", "all")
 GENERATORS = ("meanflow", "flow_matching", "diffusion")
+# `num_inference_steps` when it is not set: MeanFlow's one jump; flow matching and diffusion sample with
+# the 10 steps the benchmarks use (a single Euler or denoising step of those generators acts badly).
+DEFAULT_INFERENCE_STEPS = {"meanflow": 1, "flow_matching": 10, "diffusion": 10}
 
 
 def _check_choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
@@ -44,12 +47,15 @@ class DMPOConfig(PreTrainedConfig):
             ``[-1, 1]`` so the sampler's clamp is the true action range.
         generator: ``"meanflow"`` (DMPO: average velocity, one step), ``"flow_matching"`` (the same
             network trained on ``r = t`` only and sampled with Euler steps) or ``"diffusion"``
-            (the same network as a DDPM noise predictor, Diffusion Policy's generator; sample it with
-            ``num_inference_steps`` = 10 DDIM or 100 DDPM steps). Same encoders, clamp and
-            normalisation for all three.
+            (the same network as a DDPM noise predictor, Diffusion Policy's generator; it samples with
+            10 strided DDPM steps by default). Same encoders, clamp and normalisation for all three.
         diffusion_train_steps / diffusion_beta_schedule: the DDPM forward process (``T`` steps;
             ``squaredcos_cap_v2`` cosine or ``linear`` betas).
-        diffusion_sampler / ddim_eta: ``"ddim"`` (``eta = 0``: deterministic) or ``"ddpm"``.
+        diffusion_sampler / ddim_eta: ``"ddpm"`` (the default: the posterior's noise at every step) or
+            ``"ddim"`` (``eta = 0``: deterministic; ``eta = 1``: DDPM's noise with DDIM's mean). At 10 steps,
+            100 held-out episodes of one checkpoint each: DDPM 81% / 86% (FetchPickAndPlace / PickCube), DDIM
+            ``eta = 1`` 79% / 78%, DDIM ``eta = 0`` 59% / 65%; the deterministic ODE integrates the noise
+            predictor's error.
         hidden_dim / num_blocks: width and number of residual blocks of the velocity MLP.
         time_embed_dim: size of the sinusoidal embeddings of ``t`` and ``h = t - r``.
         state_embed_dim: output size of the state / environment-state encoder MLP.
@@ -72,7 +78,10 @@ class DMPOConfig(PreTrainedConfig):
         target_method: ``"jvp"`` (exact) or ``"finite_difference"`` MeanFlow target.
         fd_eps: step of the finite-difference target.
         adaptive_loss_p / adaptive_loss_c: adaptive loss weight ``1 / (err + c) ** p`` (p=0: MSE).
-        num_inference_steps: sampling steps at inference (1 = one network evaluation per chunk).
+        num_inference_steps: sampling steps at inference (1 = one network evaluation per chunk);
+            ``None`` (the default) takes the generator's (:data:`DEFAULT_INFERENCE_STEPS`: ``meanflow`` 1,
+            ``flow_matching`` 10, ``diffusion`` 10) and the saved ``config.json`` holds that integer, so a
+            checkpoint keeps the steps it was saved with; a value set explicitly is kept.
         frozen_chain_steps: the first steps of the chain that run the frozen pre-trained network
             (``frozen_model``); set by DPPO fine-tuning of the last steps only, 0 otherwise.
         clip_sample_range: actions are clamped to ``[-range, range]`` in normalised units.
@@ -122,7 +131,7 @@ class DMPOConfig(PreTrainedConfig):
     generator: str = "meanflow"
     diffusion_train_steps: int = 100
     diffusion_beta_schedule: str = "squaredcos_cap_v2"
-    diffusion_sampler: str = "ddim"
+    diffusion_sampler: str = "ddpm"  # 10 steps: DDPM 81-86%, deterministic DDIM 59-65% (see the docstring)
     ddim_eta: float = 0.0
     hidden_dim: int = 256
     num_blocks: int = 3
@@ -153,7 +162,7 @@ class DMPOConfig(PreTrainedConfig):
     adaptive_loss_c: float = MeanFlowLossConfig.adaptive_c
 
     # Inference
-    num_inference_steps: int = 1
+    num_inference_steps: int | None = None  # None: DEFAULT_INFERENCE_STEPS[generator], resolved in __post_init__
     frozen_chain_steps: int = 0
     clip_sample_range: float = 1.0
     hold_noise: bool = False
@@ -193,6 +202,11 @@ class DMPOConfig(PreTrainedConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         _check_choice("generator", self.generator, GENERATORS)
+        if self.num_inference_steps is None:
+            steps = DEFAULT_INFERENCE_STEPS[self.generator]
+            if self.generator == "diffusion" and isinstance(self.diffusion_train_steps, int):
+                steps = max(1, min(steps, self.diffusion_train_steps))  # a short forward process has fewer
+            self.num_inference_steps = steps
         _check_choice("diffusion_beta_schedule", self.diffusion_beta_schedule, BETA_SCHEDULES)
         _check_choice("diffusion_sampler", self.diffusion_sampler, DIFFUSION_SAMPLERS)
         _check_choice("time_sampler", self.time_sampler, TIME_SAMPLERS)

@@ -109,8 +109,8 @@ def test_ddpm_loss_is_epsilon_regression():
 def test_diffusion_policy_trains_and_samples_with_both_samplers():
     torch.manual_seed(0)
     cfg = DMPOConfig(input_features=dict(STATE), output_features=dict(ACT), device="cpu", generator="diffusion", n_obs_steps=1,
-                     num_inference_steps=10, hidden_dim=64, diffusion_train_steps=20, use_ema=False,
-                     dispersive_variant="none")
+                     num_inference_steps=10, diffusion_sampler="ddim", hidden_dim=64, diffusion_train_steps=20,
+                     use_ema=False, dispersive_variant="none")
     policy = DMPOPolicy(cfg)
     # one fixed target chunk per observation: the loss must fall and DDIM sampling must land near it
     obs = torch.rand(64, 5)

@@ -37,6 +37,16 @@ def camera_run(reach_image_dataset, tmp_path_factory):
     return out, proc.stdout + proc.stderr
 
 
+@pytest.fixture(scope="module")
+def diffusion_run(reach_dataset, tmp_path_factory):
+    """``--policy.generator=diffusion`` and nothing about sampling: the checkpoint must act with diffusion's
+    default steps, not MeanFlow's one (issue 39)."""
+    out = tmp_path_factory.mktemp("train") / "diffusion"
+    lerobot_train(reach_dataset, out, steps=20, extra=["--policy.generator=diffusion", "--policy.hidden_dim=64",
+                                                       "--policy.num_blocks=1", "--log_freq=10"])
+    return out / "checkpoints" / "last" / "pretrained_model"
+
+
 def _check_run(out, log, min_drop):
     mf = _meanflow_losses(log)
     assert len(mf) >= 4, log[-3000:]
@@ -101,3 +111,31 @@ def test_checkpoint_loads_through_lerobot_factory_with_processors(state_run, rea
     assert action.shape == (1, 2)
     lo, hi = ds.meta.stats["action"]["min"], ds.meta.stats["action"]["max"]
     assert torch.all(action >= torch.as_tensor(lo) - 1e-4) and torch.all(action <= torch.as_tensor(hi) + 1e-4)
+
+
+def test_a_diffusion_checkpoint_from_lerobot_train_acts_with_the_generators_default_steps(diffusion_run,
+                                                                                          reach_dataset):
+    """Loaded the way ``lerobot-eval`` loads it, the checkpoint runs 10 network evaluations (DDPM) per
+    chunk; a ``--policy.num_inference_steps=1`` given at evaluation is respected."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    from lerobot_dmpo.configuration_dmpo import DEFAULT_INFERENCE_STEPS
+
+    saved = json.loads((diffusion_run / "config.json").read_text())
+    assert saved["generator"] == "diffusion" and saved["diffusion_sampler"] == "ddpm"
+    assert saved["num_inference_steps"] == DEFAULT_INFERENCE_STEPS["diffusion"] == 10
+    ds = LeRobotDataset("local/reach", root=reach_dataset)
+    for overrides, steps in (([], 10), (["--num_inference_steps=1"], 1)):
+        cfg = PreTrainedConfig.from_pretrained(diffusion_run, cli_overrides=overrides)
+        cfg.pretrained_path = diffusion_run
+        policy = make_policy(cfg, ds_meta=ds.meta).eval()
+        assert isinstance(policy, DMPOPolicy) and policy.config.num_inference_steps == steps
+        pre, post = make_pre_post_processors(cfg, pretrained_path=str(diffusion_run))
+        calls = []  # calls of the network it acts with (the EMA copy) for the first chunk
+        hook = policy.inference_model.velocity.register_forward_hook(lambda *_, calls=calls: calls.append(1))
+        action = post(policy.select_action(pre({"observation.state": ds[0]["observation.state"]})))
+        hook.remove()
+        assert action.shape == (1, 2) and torch.isfinite(action).all()
+        assert len(calls) == steps, (overrides, len(calls))

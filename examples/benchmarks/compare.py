@@ -39,9 +39,10 @@ from lerobot_dmpo import reporting  # noqa: E402
 BC_METHODS: dict[str, list[str]] = {
     "dmpo": ["--policy.dispersive_variant=infonce_l2"],  # the paper's DMPO (the package default has it off)
     "flow": ["--policy.generator=flow_matching", "--policy.num_inference_steps=10"],
+    # the published rows sample (and DPPO fine-tunes) deterministic DDIM-10; the package default is DDPM-10 now
     "diffusion": ["--policy.generator=diffusion", "--policy.num_inference_steps=10",
-                  "--policy.dispersive_variant=none"],
-    "d2ppo": ["--policy.generator=diffusion", "--policy.num_inference_steps=10",
+                  "--policy.diffusion_sampler=ddim", "--policy.dispersive_variant=none"],
+    "d2ppo": ["--policy.generator=diffusion", "--policy.num_inference_steps=10", "--policy.diffusion_sampler=ddim",
               "--policy.dispersive_variant=infonce_l2", "--policy.dispersive_layer=early"],
 }
 # (label, BC method, lerobot-eval overrides, NFE)
