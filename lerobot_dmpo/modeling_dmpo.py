@@ -24,7 +24,7 @@ from .generative.flow import flow_matching_loss
 from .generative.meanflow import meanflow_loss, sample_times
 from .nn.critic import CriticEnsemble, pick_best
 from .nn.encoders import ObservationEncoder
-from .nn.velocity import ExplorationStd, ResidualMLPVelocity, select_blocks
+from .nn.velocity import ExplorationStd, ResidualMLPVelocity, Tangent, select_blocks
 
 
 class DMPOModel(nn.Module):
@@ -85,9 +85,12 @@ class DMPOModel(nn.Module):
         """Observation embedding ``(B, cond_dim)``."""
         return self.encoder(obs)
 
-    def u(self, z: Tensor, t: Tensor, r: Tensor, cond: Tensor) -> Tensor:
-        """Average velocity over ``[r, t]``: ``(B, horizon, action_dim)``."""
-        return self.velocity(z, t, r, cond)
+    def u(
+        self, z: Tensor, t: Tensor, r: Tensor, cond: Tensor, tangent: Tangent | None = None
+    ) -> Tensor | tuple[Tensor, Tensor]:
+        """Average velocity over ``[r, t]``: ``(B, horizon, action_dim)`` (with a ``tangent``, also its
+        derivative on some rows: :meth:`~lerobot_dmpo.nn.velocity.ResidualMLPVelocity.forward`)."""
+        return self.velocity(z, t, r, cond, tangent)
 
     def chain(self, num_steps: int | None = None) -> Chain:
         """The sampling chain of the current config with ``num_steps`` (default: ``num_inference_steps``)
@@ -126,19 +129,19 @@ class DMPOModel(nn.Module):
         cond = self.encode(batch)
         capture = self.capture
 
-        def u_fn(z, t, r):
+        def u_fn(z, t, r, c, tangent=None):
             if capture is None:
-                return self.u(z, t, r, cond), []
+                return self.u(z, t, r, c, tangent), []
             with capture.capture() as feats:
-                u = self.u(z, t, r, cond)
-            return u, list(feats)
+                out = self.u(z, t, r, c, tangent)
+            return out, list(feats)
 
         draws = self._data_parallel_draws(actions)
         if cfg.generator in ("flow_matching", "diffusion"):
             feats: list[Tensor] = []
 
             def u_once(z, t, r):
-                u, f = u_fn(z, t, r)
+                u, f = u_fn(z, t, r, cond)
                 feats.extend(f)
                 return u
             if cfg.generator == "diffusion":
@@ -148,7 +151,7 @@ class DMPOModel(nn.Module):
                 gen_loss = flow_matching_loss(u_once, actions, self.loss_cfg, **draws)
                 info = {"fm_loss": gen_loss.detach().mean()}
         else:
-            out = meanflow_loss(u_fn, actions, self.loss_cfg, has_aux=True, **draws)
+            out = meanflow_loss(u_fn, actions, self.loss_cfg, has_aux=True, cond=cond, **draws)
             gen_loss, feats = out.loss, out.aux
             info = {"meanflow_loss": gen_loss.detach().mean(), "meanflow_mse": out.mse, "fm_loss": out.fm_mse}
 

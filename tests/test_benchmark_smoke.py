@@ -86,6 +86,25 @@ def test_benchmark_quick_prints_both_tables(tmp_path):
         assert row["median_ms"] > 0 and math.isfinite(row["median_ms"]) and len(row["times_ms"]) == row["n"]
 
 
+def test_bc_step_cost_quick_prints_every_generator_at_each_batch(tmp_path):
+    cmd = [sys.executable, str(SCRIPT.parent / "bc_step_cost.py"), "--quick", "--skip-diffusion", "--batch-sizes", "8",
+           "16", "--repeats", "2", "--warmup", "1", "--no-progress", "--out", str(tmp_path / "bc")]
+    proc = subprocess.run(cmd, env=TEST_ENV, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, f"{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
+    for b in (8, 16):
+        rows = _table_rows(proc.stdout, f"## Batch {b}")
+        names = [r[0] for r in rows]
+        assert len(rows) == 8 and "flow matching" in names
+        assert sum("(before)" in n for n in names) == 2 and any("forward_ad" in n for n in names)
+        for row in rows:
+            for cell in row[3:-1]:
+                _positive(cell)
+            assert all(_positive(x) for x in row[-1].split("-"))  # the per-round spread, "lo-hi"
+        assert rows[names.index("flow matching")][-2:] == ["1.00x", "1.00x-1.00x"]
+    data = json.loads((tmp_path / "bc.json").read_text())
+    assert len(data["rows"]) == 16 and all(len(r["times_ms"]) == r["n"] == 2 for r in data["rows"])
+
+
 def test_one_step_gap_study_runs_and_reports_every_sampler_count(tmp_path):
     script = SCRIPT.parent / "one_step_gap.py"
     cmd = [sys.executable, str(script), "--steps", "5", "--seeds", "1", "--only", "uniform,uniform_interval",

@@ -252,3 +252,154 @@ def test_uniform_interval_and_mixture_samplers_cover_long_jumps():
     assert (t_mix > 0.9).float().mean() > 5 * (t_ln > 0.9).float().mean()
     with pytest.raises(ValueError, match="uniform_time_fraction"):
         MeanFlowLossConfig(time_sampler="uniform", uniform_time_fraction=0.5)
+
+
+# -- the row-wise path: du/dt only on the rows with r != t ------------------------------------------
+
+
+def _dropout_net(p: float):
+    torch.manual_seed(0)
+    net = ResidualMLPVelocity(horizon=4, action_dim=3, cond_dim=5, hidden_dim=32, num_blocks=2, time_embed_dim=16,
+                              dropout=p).double().train()
+    for q in net.parameters():
+        q.data.normal_(0, 0.3)
+    return net
+
+
+def _mixed_batch(b=16):
+    """Half the rows r = t (flow-matching pairs), one the one-step query (1, 0), the rest intervals."""
+    a, e, cond, t, r = _batch(b=b, dtype=torch.float64)
+    r = torch.where(torch.arange(b) % 2 == 0, t, r)
+    t[1], r[1] = 1.0, 0.0
+    return a, e, cond, t, r
+
+
+def _old_forward(net, z, t, r, cond):
+    """The velocity network's forward as it was written before the tangent pass (the whole-module calls)."""
+    c = net.cond_mlp(torch.cat([net.t_embed(t), net.h_embed(t - r), cond], dim=-1))
+    x = net.in_proj(torch.cat([z.flatten(1), c], dim=-1))
+    for block in net.blocks:
+        scale, shift = block.film(c).chunk(2, dim=-1)
+        x = x + block.mlp(block.norm(x) * (1 + scale) + shift)
+    return net.out_proj(net.out_norm(x)).view(z.shape[0], net.horizon, net.action_dim)
+
+
+@pytest.mark.parametrize("dropout", [0.0, 0.2])
+def test_velocity_forward_is_bitwise_the_module_composition(dropout):
+    """The explicit dropout mask draws what nn.Dropout drew: same outputs, bit for bit, same RNG after."""
+    net = _dropout_net(dropout).float()
+    a, e, cond, t, r = (x.float() for x in _mixed_batch())
+    z = interpolate(a, e, t)
+    torch.manual_seed(3)
+    new = net(z, t, r, cond)
+    after_new = torch.get_rng_state()
+    torch.manual_seed(3)
+    old = _old_forward(net, z, t, r, cond)
+    assert torch.equal(new, old) and torch.equal(after_new, torch.get_rng_state())
+
+
+@pytest.mark.parametrize("dropout", [0.0, 0.2])
+def test_network_tangent_pass_equals_torch_func_jvp(dropout):
+    """du on a subset of rows along a general tangent (dz, dt, dr) = forward-mode autodiff, the mask shared."""
+    net = _dropout_net(dropout)
+    a, e, cond, t, r = _mixed_batch()
+    z = interpolate(a, e, t)
+    g = torch.Generator().manual_seed(4)
+    dz, dt, dr = torch.randn(z.shape, generator=g, dtype=z.dtype), torch.randn(16, generator=g, dtype=z.dtype), \
+        torch.randn(16, generator=g, dtype=z.dtype)
+    torch.manual_seed(5)
+    u_ref, du_ref = torch.func.jvp(lambda z_, t_, r_: net(z_, t_, r_, cond), (z, t, r), (dz, dt, dr))
+    for rows in (torch.tensor([0, 3, 4, 9, 15]), torch.arange(16), torch.zeros(0, dtype=torch.long)):
+        torch.manual_seed(5)
+        u, du = net(z, t, r, cond, (rows, dz[rows], dt[rows], dr[rows]))
+        assert du.shape == (len(rows), 4, 3) and not du.requires_grad and u.requires_grad
+        torch.testing.assert_close(u, u_ref, rtol=0, atol=1e-12)
+        torch.testing.assert_close(du, du_ref[rows], rtol=0, atol=1e-10)
+    assert du_ref.abs().max() > 1e-1
+    if dropout:  # the mask is active: another seed changes the derivative
+        torch.manual_seed(6)
+        _, du_other = net(z, t, r, cond, (torch.arange(16), dz, dt, dr))
+        assert (du_other - du_ref).abs().max() > 1e-2
+
+
+@pytest.mark.parametrize("has_aux", [False, True], ids=["plain", "hooked-features"])
+@pytest.mark.parametrize("dropout", [0.0, 0.2])
+@pytest.mark.parametrize("method", ["jvp", "finite_difference"])
+def test_rowwise_loss_and_gradients_equal_the_whole_batch_path(method, dropout, has_aux):
+    """The loss with ``cond`` (du/dt only where r != t, one primal pass) has the loss and the gradients
+    (parameters and conditioning) of the whole-batch path, in float64 with the same seed: the primal
+    draws the same dropout masks on both paths, so the comparison is row for row."""
+    from lerobot_dmpo.generative.dispersive import FeatureCapture, dispersive_loss
+
+    net = _dropout_net(dropout)
+    a, e, cond, t, r = _mixed_batch()
+    cfg = MeanFlowLossConfig(target_method=method, fd_eps=1e-5)
+    cap = FeatureCapture([net.blocks[1]])
+
+    def with_aux(call):
+        if not has_aux:
+            return call()
+        with cap.capture() as feats:
+            out = call()
+        return out, list(feats)
+
+    def run(rowwise: bool, seed: int = 5):
+        net.zero_grad()
+        c = cond.clone().requires_grad_(True)
+        torch.manual_seed(seed)
+        if rowwise:
+            u_fn = lambda z_, t_, r_, c_, tangent=None: with_aux(lambda: net(z_, t_, r_, c_, tangent))  # noqa: E731
+            out = meanflow_loss(u_fn, a, cfg, noise=e, t=t, r=r, has_aux=has_aux, cond=c)
+        else:
+            u_fn = lambda z_, t_, r_: with_aux(lambda: net(z_, t_, r_, c))  # noqa: E731
+            out = meanflow_loss(u_fn, a, cfg, noise=e, t=t, r=r, has_aux=has_aux)
+        total = out.loss.sum() + (dispersive_loss(out.aux[0], "infonce_l2") if has_aux else 0.0)
+        total.backward()
+        return out.loss.detach(), [p.grad.clone() for p in net.parameters()] + [c.grad], out
+
+    loss, grads, out = run(rowwise=True)
+    loss_ref, grads_ref, out_ref = run(rowwise=False)
+    torch.testing.assert_close(loss, loss_ref, rtol=0, atol=1e-6)
+    assert max((g - g_ref).abs().max().item() for g, g_ref in zip(grads, grads_ref, strict=True)) <= 1e-6
+    if has_aux:
+        assert out.aux[0].shape == (16, 32)
+        torch.testing.assert_close(out.aux[0], out_ref.aux[0], rtol=0, atol=1e-12)
+    # not trivially equal: the r != t rows' target holds the derivative term, and dropout is active
+    assert loss.abs().max() > 1e-1 and max(g.abs().max().item() for g in grads) > 1e-1
+    z, v = interpolate(a, e, t), e - a
+    _, tgt, _ = meanflow_target(lambda z_, t_, r_, c_, tangent=None: net(z_, t_, r_, c_, tangent), z, t, r, v,
+                                method=method, fd_eps=1e-5, cond=cond)
+    assert torch.equal(tgt[t == r], v[t == r]) and (tgt[t != r] - v[t != r]).abs().max() > 1e-2
+    if dropout:
+        assert (run(rowwise=True, seed=6)[0] - loss).abs().max() > 1e-2
+
+
+def test_rowwise_finite_difference_evaluates_only_the_interval_rows():
+    """Without random layers the two shifts run once, on the r != t rows only; with dropout on the whole
+    batch from the primal's RNG state (each row's mask repeated)."""
+    a, e, cond, t, r = _mixed_batch()
+    z, v = interpolate(a, e, t), e - a
+    for dropout, expected in ((0.0, [16, 2 * int((t != r).sum())]), (0.2, [16, 16, 16])):
+        net = _dropout_net(dropout)
+        sizes = []
+
+        def u_fn(z_, t_, r_, c_, tangent=None, net=net, sizes=sizes):
+            sizes.append(z_.shape[0])
+            return net(z_, t_, r_, c_, tangent)
+
+        torch.manual_seed(0)
+        meanflow_target(u_fn, z, t, r, v, method="finite_difference", cond=cond)
+        assert sizes == expected
+        sizes.clear()
+        meanflow_target(u_fn, z, t, r, v, method="jvp", cond=cond)
+        assert sizes == [16]  # one pass: the tangent rides along the primal
+
+
+def test_rowwise_target_with_no_interval_rows_is_v():
+    net = _dropout_net(0.0)
+    a, e, cond, t, _ = _mixed_batch()
+    z, v = interpolate(a, e, t), e - a
+    for method in ("jvp", "finite_difference"):
+        u, tgt, _ = meanflow_target(lambda z_, t_, r_, c_, tangent=None: net(z_, t_, r_, c_, tangent), z, t, t, v,
+                                    method=method, cond=cond)
+        assert torch.equal(tgt, v) and u.requires_grad

@@ -97,6 +97,28 @@ def test_forward_backward_and_logged_losses(inputs, layer):
     assert per_sample.shape == (8,)
 
 
+@pytest.mark.parametrize("layer", ["obs_embedding", "mid"])
+def test_bc_loss_with_jvp_and_finite_difference_targets_agree_float64(layer):
+    """The BC step's two targets (the network's tangent pass and the central difference, each only on
+    the rows with r != t) give the same loss and gradients, the dispersive loss hooked on a block too."""
+    out = {}
+    for method in ("jvp", "finite_difference"):
+        torch.manual_seed(0)
+        policy = DMPOPolicy(_cfg(dispersive_variant="infonce_l2", dispersive_layer=layer, target_method=method,
+                                 fd_eps=1e-6)).double()
+        for p in policy.model.velocity.parameters():  # FiLM starts at zero: randomise every path
+            p.data.normal_(0, 0.2)
+        batch = {k: v.double() for k, v in _batch(policy.config, b=16).items()}
+        torch.manual_seed(1)
+        loss, logs = policy(batch)
+        loss.backward()
+        out[method] = loss.detach(), logs, [p.grad for p in policy.model.parameters() if p.grad is not None]
+    (l_j, logs_j, g_j), (l_f, logs_f, g_f) = out["jvp"], out["finite_difference"]
+    assert len(g_j) == len(g_f) > 10 and logs_j["dispersive_loss"] == logs_f["dispersive_loss"]
+    assert abs(l_j - l_f) <= 1e-6 and max((a - b).abs().max().item() for a, b in zip(g_j, g_f, strict=True)) <= 1e-6
+    assert logs_j["meanflow_loss"] > 1e-1 and logs_j["meanflow_mse"] != logs_j["fm_loss"]
+
+
 def test_dispersive_hooks_are_free_at_inference():
     policy = DMPOPolicy(_cfg(dispersive_variant="infonce_l2", dispersive_layer="all")).eval()
     blocks = policy.inference_model.velocity.blocks

@@ -313,6 +313,26 @@ def latency_table(methods: list[Method]) -> tuple[str, list[dict]]:
 # -- (b) training step ---------------------------------------------------------------------------
 
 
+def train_step(policy: nn.Module) -> Callable[[dict[str, Tensor]], None]:
+    """``step(batch)``: one BC step as lerobot-train's ``update_policy`` takes it (minus logging /
+    accelerator / lr schedule): forward, backward, grad-norm clip and step of the policy's optimiser
+    preset, then ``policy.update()`` where the policy has one (DMPO's EMA)."""
+    preset = policy.config.get_optimizer_preset()
+    opt = preset.build(policy.get_optim_params())
+    update = getattr(policy, "update", None)
+
+    def step(batch: dict[str, Tensor]) -> None:
+        loss, _ = policy.forward(batch)
+        loss.backward()
+        if preset.grad_clip_norm > 0:
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), preset.grad_clip_norm)
+        opt.step()
+        opt.zero_grad()
+        if update is not None:
+            update()
+    return step
+
+
 def train_methods(args) -> list[Method]:
     b = args.train_batch_size
     gen = torch.Generator().manual_seed(args.seed)
@@ -327,21 +347,10 @@ def train_methods(args) -> list[Method]:
     for disp in ("none", "infonce_l2"):
         for name, kw in variants:
             policy = build_dmpo(args, dispersive_variant=disp, **kw).train()
-            opt = policy.config.get_optimizer_preset().build(policy.get_optim_params())
-            clip = policy.config.optimizer_grad_clip_norm
-
-            def step(policy=policy, opt=opt, clip=clip):
-                # What lerobot-train's update_policy does per step (minus logging / accelerator).
-                loss, _ = policy.forward(batch)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(policy.parameters(), clip)
-                opt.step()
-                opt.zero_grad()
-                policy.update()  # EMA
-
             label = f"{name} (dispersive {'off' if disp == 'none' else disp})"
-            methods.append(Method(label, step, count_params(policy.model), "-", args.train_repeats,
-                                  max(2, args.warmup // 4), note=disp))
+            step = train_step(policy)
+            methods.append(Method(label, lambda step=step: step(batch), count_params(policy.model), "-",
+                                  args.train_repeats, max(2, args.warmup // 4), note=disp))
     return methods
 
 

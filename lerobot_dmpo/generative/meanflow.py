@@ -12,7 +12,10 @@ Conventions (the single source of truth for the whole package, also in the READM
 
 Everything here is pure torch (no LeRobot import) and works on any trailing action shape.
 ``u_fn`` is any callable ``u_fn(z, t, r) -> u`` with ``z`` of shape ``(B, *S)`` and ``t, r`` of
-shape ``(B,)``; observation conditioning is closed over by the caller.
+shape ``(B,)``; observation conditioning is closed over by the caller. The training loss may instead
+be given the conditioning ``cond`` ``(B, ...)`` and a row-wise network ``u_fn(z, t, r, cond)`` (row ``i``
+of ``u`` depends on row ``i`` of the inputs only) with its own tangent pass: it then evaluates
+``du/dt`` only on the rows with ``r != t`` (see :func:`meanflow_target`).
 """
 
 from __future__ import annotations
@@ -156,47 +159,92 @@ def meanflow_target(
     method: str = "jvp",
     fd_eps: float = 1e-3,
     has_aux: bool = False,
+    cond: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Any]:
     """Prediction and stop-gradient MeanFlow target.
 
     Returns ``(u, u_tgt, aux)`` where ``u = u_fn(z, t, r)`` carries gradients and
     ``u_tgt = sg(v - (t - r) * du/dt)`` with ``du/dt`` the derivative along ``(v, 1, 0)``.
 
-    ``method="jvp"`` gets ``u`` and ``du/dt`` from a single ``torch.func.jvp`` pass (the primal it
-    returns is differentiable w.r.t. the parameters). ``method="finite_difference"`` uses
+    Without ``cond``, ``u_fn(z, t, r)`` is evaluated on the whole batch: ``method="jvp"`` gets ``u``
+    and ``du/dt`` from a single ``torch.func.jvp`` pass (the primal it returns is differentiable
+    w.r.t. the parameters); ``method="finite_difference"`` uses
     ``(u(z + eps v, t + eps, r) - u(z - eps v, t - eps, r)) / (2 eps)`` and a separate primal.
 
-    With ``has_aux=True``, ``u_fn`` returns ``(u, aux)`` (e.g. hooked hidden features for the
+    With ``cond`` (the per-sample conditioning), ``u_fn(z, t, r, cond)`` is a row-wise network and
+    ``du/dt`` is computed only for the rows with ``r != t``: the others' ``(t - r) du/dt`` is zero,
+    their target ``v``. ``u`` comes from one plain pass over the whole batch (the backward of a
+    flow-matching step). ``jvp`` asks the network for its own tangent pass on those rows,
+    ``u_fn(z, t, r, cond, tangent=(rows, v[rows], 1, 0)) -> (u, du)`` (see
+    :meth:`~lerobot_dmpo.nn.velocity.ResidualMLPVelocity.forward`); ``finite_difference`` evaluates
+    both shifts of those rows in one call (see :func:`_central_difference`). Loss and gradients are
+    those of the whole-batch path.
+
+    With ``has_aux=True``, ``u_fn`` returns ``(out, aux)`` (e.g. hooked hidden features for the
     dispersive loss); ``aux`` comes from the differentiable primal pass, unwrapped from the
     forward-mode transform. Otherwise ``aux`` is None.
     """
-    if method == "jvp":
+    if method not in TARGET_METHODS:
+        raise ValueError(f"target method {method!r} is unknown; choose one of {TARGET_METHODS}")
+    if method == "jvp" and cond is None:
         tangents = (v, torch.ones_like(t), torch.zeros_like(r))
         if has_aux:
             u, dudt, aux = torch.func.jvp(u_fn, (z, t, r), tangents, has_aux=True)
         else:
             (u, dudt), aux = torch.func.jvp(u_fn, (z, t, r), tangents), None
-    elif method == "finite_difference":
-        # The three calls must see one network: a random layer in training mode (dropout) would draw a
-        # new mask per call and the difference quotient would be mask noise / (2 eps). Each call starts
-        # from the same RNG state, so every random draw (each dropout mask) is repeated exactly.
-        rng = _rng_state(z.device)
-        out = u_fn(z, t, r)
-        u, aux = out if has_aux else (out, None)
-        with torch.no_grad():
-            eps_t = torch.full_like(t, fd_eps)
-            eps_z = _bcast(eps_t, z)
-            _set_rng_state(z.device, rng)
-            u_plus = u_fn(z + eps_z * v, t + eps_t, r)
-            _set_rng_state(z.device, rng)
-            u_minus = u_fn(z - eps_z * v, t - eps_t, r)
-            if has_aux:
-                u_plus, u_minus = u_plus[0], u_minus[0]
-            dudt = (u_plus - u_minus) / (2.0 * eps_z)
+    elif method == "jvp":
+        rows = (t != r).nonzero().squeeze(1)
+        tangent = (rows, v[rows], torch.ones_like(t[rows]), torch.zeros_like(r[rows]))
+        out = u_fn(z, t, r, cond, tangent=tangent)
+        (u, du), aux = out if has_aux else (out, None)
+        dudt = torch.zeros_like(v).index_copy_(0, rows, du)
     else:
-        raise ValueError(f"target method {method!r} is unknown; choose one of {TARGET_METHODS}")
+        rng = _rng_state(z.device)
+        out = u_fn(z, t, r) if cond is None else u_fn(z, t, r, cond)
+        u, aux = out if has_aux else (out, None)
+        dudt = _central_difference(u_fn, z, t, r, v, cond, fd_eps, rng, has_aux)
     u_tgt = (v - _bcast(t - r, z) * dudt).detach()
     return u, u_tgt, aux
+
+
+@torch.no_grad()
+def _central_difference(
+    u_fn: Callable, z: Tensor, t: Tensor, r: Tensor, v: Tensor, cond: Tensor | None, eps: float, rng: Tensor,
+    has_aux: bool,
+) -> Tensor:
+    """``(u(z + eps v, t + eps, r) - u(z - eps v, t - eps, r)) / (2 eps)`` after the primal pass that
+    started from the RNG state ``rng``.
+
+    The three calls must see one network: a random layer in training mode (dropout) would draw a new
+    mask per call and the difference quotient would be mask noise / (2 eps). If the primal drew random
+    numbers, each shift runs on the whole batch from ``rng``, so every draw (each dropout mask) is
+    repeated exactly. If it drew none and ``cond`` makes ``u_fn`` row-wise, only the rows with
+    ``r != t`` are evaluated (the others are multiplied by ``t - r = 0``), both shifts in one call.
+    """
+    def call(*args):
+        out = u_fn(*args)
+        return out[0] if has_aux else out
+
+    if cond is not None and torch.equal(rng, _rng_state(z.device)):
+        rows = (t != r).nonzero().squeeze(1)
+        dudt = torch.zeros_like(v)
+        if rows.numel():
+            z_r, t_r, r_r, v_r, c_r = z[rows], t[rows], r[rows], v[rows], cond[rows]
+            e_t = torch.full_like(t_r, eps)
+            e_z = _bcast(e_t, z_r)
+            shifted = call(torch.cat([z_r + e_z * v_r, z_r - e_z * v_r]), torch.cat([t_r + e_t, t_r - e_t]),
+                           torch.cat([r_r, r_r]), torch.cat([c_r, c_r]))
+            plus, minus = shifted.chunk(2)
+            dudt.index_copy_(0, rows, (plus - minus) / (2.0 * e_z))
+        return dudt
+    extra = () if cond is None else (cond,)
+    e_t = torch.full_like(t, eps)
+    e_z = _bcast(e_t, z)
+    _set_rng_state(z.device, rng)
+    plus = call(z + e_z * v, t + e_t, r, *extra)
+    _set_rng_state(z.device, rng)
+    minus = call(z - e_z * v, t - e_t, r, *extra)
+    return (plus - minus) / (2.0 * e_z)
 
 
 def _rng_state(device: torch.device) -> Tensor:
@@ -246,10 +294,12 @@ def meanflow_loss(
     r: Tensor | None = None,
     generator: torch.Generator | None = None,
     has_aux: bool = False,
+    cond: Tensor | None = None,
 ) -> MeanFlowLoss:
     """MeanFlow training loss for a batch of (normalized) actions ``(B, *S)``.
 
-    Noise and times are drawn here unless given. See :func:`meanflow_target` for ``has_aux``.
+    Noise and times are drawn here unless given. See :func:`meanflow_target` for ``has_aux`` and
+    ``cond``.
     """
     b = action.shape[0]
     if noise is None:
@@ -259,7 +309,7 @@ def meanflow_loss(
     z = interpolate(action, noise, t)
     v = noise - action
     u, u_tgt, aux = meanflow_target(
-        u_fn, z, t, r, v, method=cfg.target_method, fd_eps=cfg.fd_eps, has_aux=has_aux
+        u_fn, z, t, r, v, method=cfg.target_method, fd_eps=cfg.fd_eps, has_aux=has_aux, cond=cond
     )
     loss = adaptive_weighted_loss(u, u_tgt, cfg.adaptive_p, cfg.adaptive_c)
     with torch.no_grad():

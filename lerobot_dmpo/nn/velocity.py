@@ -5,7 +5,26 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
+
+# ``(rows, dz, dt, dr)``: batch rows (an index tensor) and the tangents of ``z[rows]``, ``t[rows]``, ``r[rows]``.
+Tangent = tuple[Tensor, Tensor, Tensor, Tensor]
+
+
+def _mish_tangent(pre: Tensor, d: Tensor) -> Tensor:
+    """Derivative of ``mish`` at ``pre`` along ``d``: elementwise, so it is mish's backward applied to ``d``."""
+    return torch.ops.aten.mish_backward(d, pre)
+
+
+def _layer_norm_tangent(x: Tensor, dx: Tensor, eps: float, weight: Tensor | None) -> Tensor:
+    """Derivative of ``layer_norm(x)`` over the last dim along ``dx``:
+    ``(dx - mean(dx) - x_hat * mean(dx * x_hat)) / sigma`` (times the affine weight, if any)."""
+    centred = x - x.mean(-1, keepdim=True)
+    rstd = torch.rsqrt(centred.pow(2).mean(-1, keepdim=True) + eps)
+    x_hat = centred * rstd
+    d = (dx - dx.mean(-1, keepdim=True) - x_hat * (dx * x_hat).mean(-1, keepdim=True)) * rstd
+    return d if weight is None else d * weight
 
 
 class SinusoidalEmbedding(nn.Module):
@@ -28,6 +47,12 @@ class SinusoidalEmbedding(nn.Module):
         angles = x[:, None] * self.freqs.to(x.dtype)[None, :]
         return torch.cat([angles.sin(), angles.cos()], dim=-1)
 
+    def tangent(self, x: Tensor, dx: Tensor) -> Tensor:
+        """Derivative of ``forward(x)`` along ``dx`` ``(B,)``: ``(B, dim)``."""
+        freqs = self.freqs.to(x.dtype)[None, :]
+        angles, scaled = x[:, None] * freqs, dx[:, None] * freqs
+        return torch.cat([angles.cos() * scaled, -angles.sin() * scaled], dim=-1)
+
 
 class ResidualBlock(nn.Module):
     """Pre-norm MLP block with FiLM (scale/shift) conditioning: ``x + W2 act(W1 film(LN(x)))``."""
@@ -40,9 +65,28 @@ class ResidualBlock(nn.Module):
         nn.init.zeros_(self.film.weight)
         nn.init.zeros_(self.film.bias)
 
-    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
+    def forward(
+        self, x: Tensor, cond: Tensor, tangent: tuple[Tensor, Tensor, Tensor] | None = None
+    ) -> Tensor | tuple[Tensor, Tensor]:
+        """The block's output; with ``tangent = (rows, dx, dcond)`` also its derivative on ``rows`` along
+        ``(dx, dcond)``, without gradients (see :meth:`ResidualMLPVelocity.forward`)."""
+        lin1, act, drop, lin2 = self.mlp
         scale, shift = self.film(cond).chunk(2, dim=-1)
-        return x + self.mlp(self.norm(x) * (1 + scale) + shift)
+        normed = self.norm(x)
+        pre = lin1(normed * (1 + scale) + shift)
+        h = act(pre)
+        # Dropout as an explicit mask (the same draws as `drop(h)`), so the tangent sees the primal's mask.
+        mask = drop(torch.ones_like(h)) if drop.training and drop.p > 0 else None
+        out = x + lin2(h if mask is None else h * mask)
+        if tangent is None:
+            return out
+        rows, dx, dcond = tangent
+        with torch.no_grad():
+            dscale, dshift = F.linear(dcond, self.film.weight).chunk(2, dim=-1)
+            dnormed = _layer_norm_tangent(x[rows], dx, self.norm.eps, None)
+            dh = _mish_tangent(pre[rows], F.linear(dnormed * (1 + scale[rows]) + normed[rows] * dscale + dshift,
+                                                   lin1.weight))
+            return out, dx + F.linear(dh if mask is None else dh * mask[rows], lin2.weight)
 
 
 class ResidualMLPVelocity(nn.Module):
@@ -52,6 +96,8 @@ class ResidualMLPVelocity(nn.Module):
     ``cond`` ``(B, cond_dim)`` (the observation embedding) -> ``u`` ``(B, horizon, action_dim)``.
     Time enters as embeddings of ``t`` and ``h = t - r`` (``h = 0``: instantaneous velocity).
     The residual blocks are exposed as ``self.blocks`` so the dispersive loss can hook them.
+    Rows are independent (LayerNorm, no batch statistics): row ``i`` of ``u`` depends on row ``i`` of
+    the inputs only, so any subset of a batch may be evaluated on its own.
     """
 
     def __init__(
@@ -77,12 +123,39 @@ class ResidualMLPVelocity(nn.Module):
         self.out_norm = nn.LayerNorm(hidden_dim)
         self.out_proj = nn.Linear(hidden_dim, horizon * action_dim)
 
-    def forward(self, z: Tensor, t: Tensor, r: Tensor, cond: Tensor) -> Tensor:
-        c = self.cond_mlp(torch.cat([self.t_embed(t), self.h_embed(t - r), cond], dim=-1))
+    def forward(
+        self, z: Tensor, t: Tensor, r: Tensor, cond: Tensor, tangent: Tangent | None = None
+    ) -> Tensor | tuple[Tensor, Tensor]:
+        """``u`` ``(B, horizon, action_dim)``; with ``tangent = (rows, dz, dt, dr)`` the pair ``(u, du)``.
+
+        ``du`` ``(len(rows), horizon, action_dim)`` is the derivative (JVP) of ``u[rows]`` along the
+        tangent ``(dz, dt, dr)`` of ``(z[rows], t[rows], r[rows])``, ``cond`` held fixed: each layer's
+        derivative is applied beside the primal pass, for those rows only and without gradients (it
+        feeds a stop-gradient target). ``u`` comes from the one primal pass, so its backward is that of
+        a plain forward. Forward-mode autodiff (``torch.func.jvp``) gives the same ``du`` at several
+        times the cost on CPU (docs/bc_step_cost.md).
+        """
+        lin0, act, lin1 = self.cond_mlp
+        pre = lin0(torch.cat([self.t_embed(t), self.h_embed(t - r), cond], dim=-1))
+        c = lin1(act(pre))
         x = self.in_proj(torch.cat([z.flatten(1), c], dim=-1))
+        if tangent is None:
+            for block in self.blocks:
+                x = block(x, c)
+            return self.out_proj(self.out_norm(x)).view(z.shape[0], self.horizon, self.action_dim)
+        rows, dz, dt, dr = tangent
+        with torch.no_grad():
+            t_rows, h_rows = t[rows], t[rows] - r[rows]
+            dtime = torch.cat([self.t_embed.tangent(t_rows, dt), self.h_embed.tangent(h_rows, dt - dr)], dim=-1)
+            dc = F.linear(_mish_tangent(pre[rows], F.linear(dtime, lin0.weight[:, : dtime.shape[1]])), lin1.weight)
+            dx = F.linear(torch.cat([dz.flatten(1), dc], dim=-1), self.in_proj.weight)
         for block in self.blocks:
-            x = block(x, c)
-        return self.out_proj(self.out_norm(x)).view(z.shape[0], self.horizon, self.action_dim)
+            x, dx = block(x, c, (rows, dx, dc))
+        u = self.out_proj(self.out_norm(x)).view(z.shape[0], self.horizon, self.action_dim)
+        with torch.no_grad():
+            du = F.linear(_layer_norm_tangent(x[rows], dx, self.out_norm.eps, self.out_norm.weight),
+                          self.out_proj.weight)
+        return u, du.view(rows.shape[0], self.horizon, self.action_dim)
 
 
 def select_blocks(blocks: nn.ModuleList, which: str) -> list[nn.Module]:
