@@ -12,7 +12,7 @@ export WANDB_MODE ?= disabled
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install system-deps test test-all lint demo bench bench-tasks bench-vit-stem bench-finetune bench-one-step bench-bc bench-compare bench-dispersive bench-diffusion bench-faults bench-long bench-scale bench-qlearn clean
+.PHONY: install system-deps test test-all lint demo bench bench-bc-step bench-tasks bench-vit-stem bench-finetune bench-one-step bench-bc bench-compare bench-dispersive bench-diffusion bench-faults bench-long bench-scale bench-qlearn gpu-check clean
 
 install: $(STAMP)
 
@@ -43,6 +43,12 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/python examples/benchmarks/latency.py --out outputs/benchmarks/latency
+	$(VENV)/bin/python examples/benchmarks/bc_step_cost.py --out outputs/benchmarks/bc_step_cost
+
+## The BC step of each generator (MeanFlow JVP / finite difference, flow matching, diffusion, LeRobot diffusion),
+## batch 64 and 256, interleaved in one process with 1 torch thread.
+bench-bc-step: $(STAMP)
+	$(VENV)/bin/python examples/benchmarks/bc_step_cost.py --out outputs/benchmarks/bc_step_cost
 
 bench-vit-stem: $(STAMP)
 	$(VENV)/bin/python examples/benchmarks/vit_stem_cost.py --out outputs/benchmarks/vit_stem_cost
@@ -113,6 +119,13 @@ bench-diffusion: $(STAMP)
 	done; \
 	$(VENV)/bin/python examples/benchmarks/diffusion_baseline.py --task $(DIFFUSION_TASK) --out \
 	  outputs/benchmarks/diffusion_lr_sweep --lr-sweep $(foreach lr,$(DIFFUSION_LRS),outputs/benchmarks/diffusion_lr$(lr))
+
+## The GPU path on a CUDA machine, one run under 8 minutes: the GPU tests, GPU-vs-CPU timings (latency, BC
+## step, PPO env steps/s with ManiSkill GPU simulation), lerobot-train/-eval on cuda; one report (docs/gpu.md).
+## Without CUDA it says so and exits 0; GPU_CHECK_ARGS=--dry-run runs every stage on the CPU at tiny sizes.
+GPU_CHECK_ARGS ?=
+gpu-check: $(STAMP)
+	$(VENV)/bin/python scripts/gpu_check.py $(GPU_CHECK_ARGS)
 
 clean:
 	rm -rf $(VENV) outputs
