@@ -104,9 +104,25 @@ def _apt_etc(tmp_path: Path, files: dict[str, str]) -> Path:
     return etc
 
 
-def _run(*args: str, env: dict[str, str] | None = None, prefix: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
-    return subprocess.run([*prefix, "bash", str(SCRIPT), *args], env={**os.environ, **(env or {})},
+def _run(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(["bash", str(SCRIPT), *args], env={**os.environ, **(env or {})},
                           capture_output=True, text=True, timeout=30)
+
+
+def _run_as_nobody(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """The script run as user ``nobody``, from a world-readable copy (the checkout may sit in a folder only
+    its owner can enter, as ``mktemp -d`` makes them) and from ``/``."""
+    where = Path(tempfile.mkdtemp(prefix="dmpo-script-"))
+    try:
+        where.chmod(0o755)
+        script = where / SCRIPT.name
+        shutil.copy(SCRIPT, script)
+        script.chmod(0o755)
+        return subprocess.run(["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", "bash", str(script),
+                               *args], env={**os.environ, **(env or {})}, cwd="/", capture_output=True, text=True,
+                              timeout=30)
+    finally:
+        shutil.rmtree(where)
 
 
 @pytest.mark.parametrize("layout", list(LAYOUTS))
@@ -143,15 +159,14 @@ def test_not_root_with_packages_missing_fails_with_what_to_do():
     empty = Path(tempfile.mkdtemp(prefix="dmpo-dpkg-"))
     try:
         empty.chmod(0o755)
-        nobody = ("setpriv", "--reuid=65534", "--regid=65534", "--clear-groups")
-        proc = _run(env={"DPKG_ADMINDIR": str(empty)}, prefix=nobody)
+        proc = _run_as_nobody(env={"DPKG_ADMINDIR": str(empty)})
         assert proc.returncode == 1, (proc.stdout, proc.stderr)
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1, proc.stderr
         assert "not root" in lines[0] and "sudo" in lines[0] and "mesa-vulkan-drivers" in lines[0]
         assert "DMPO_SKIP_SYSTEM_DEPS=1" in lines[0]
         # the documented way out for a machine that does not need them (a GPU Vulkan driver, no ManiSkill)
-        proc = _run(env={"DPKG_ADMINDIR": str(empty), "DMPO_SKIP_SYSTEM_DEPS": "1"}, prefix=nobody)
+        proc = _run_as_nobody(env={"DPKG_ADMINDIR": str(empty), "DMPO_SKIP_SYSTEM_DEPS": "1"})
         assert proc.returncode == 0 and "skipped" in proc.stderr, proc.stderr
     finally:
         shutil.rmtree(empty)
@@ -163,7 +178,7 @@ def test_installed_packages_are_reported_without_root():
     if mesa.returncode != 0 or not mesa.stdout.split(":")[-1].split(".")[0].isdigit() \
             or int(mesa.stdout.split(":")[-1].split(".")[0]) < 25:
         pytest.skip("this machine has no Mesa >= 25 installed")
-    proc = _run(prefix=("setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"))
+    proc = _run_as_nobody()
     assert proc.returncode == 0, proc.stderr
     assert "present" in proc.stdout and f"Mesa {int(mesa.stdout.split(':')[-1].split('.')[0])}" in proc.stdout
 
