@@ -27,9 +27,10 @@ torch.set_num_threads(1)
 
 # The longest files (measured: minutes each) start first, so the two xdist workers finish together
 # (`make test` runs `pytest -n 2 --dist loadfile --no-loadscope-reorder`: files in this order).
-_LONGEST_FIRST = ("test_demo.py", "test_multimodal.py", "test_lerobot_eval.py", "test_torchrl_algos.py",
-                  "test_lerobot_train.py", "test_torchrl_finetune.py", "test_benchmark_smoke.py",
-                  "test_maniskill_vec.py", "test_distributed_bc.py")
+_LONGEST_FIRST = ("test_demo.py", "test_lerobot_eval.py", "test_lerobot_train.py", "test_benchmark_smoke.py",
+                  "test_distributed_bc.py", "test_torchrl_algos.py", "test_gpu_check.py", "test_multimodal.py",
+                  "test_torchrl_finetune.py", "test_record.py", "test_cli.py", "test_startup.py",
+                  "test_maniskill_vec.py")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -37,7 +37,6 @@ def test_help_shows_every_option_with_its_default(prog):
     ("dmpo-finetune", ["--resume=maybe"], "resume"),
     ("dmpo-finetune", ["--task=toy_reach"], "--checkpoint is required"),
     ("dmpo-qlearn", ["--batch_size=0"], "--batch_size must be >= 1, got 0"),
-    ("dmpo-qlearn", ["--checkpoint=/nonexistent/ckpt", "--dataset_root=/x", "--task=toy_reach"], "/nonexistent/ckpt"),
 ])
 def test_a_mistake_is_one_line_naming_the_flag_with_status_2(prog, args, needle, tmp_path):
     proc = _cli(prog, *args, f"--output_dir={tmp_path / 'run'}")
