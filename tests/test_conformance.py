@@ -35,7 +35,15 @@ def test_registry_name_and_config_annotation():
 
 
 def test_defaults_construct():
-    DMPOPolicy(DMPOConfig(input_features=dict(STATE), output_features=dict(ACT), device="cpu"))
+    """The defaults build a policy whose shapes follow the features and whose config keeps the defaults."""
+    cfg = DMPOConfig(input_features=dict(STATE), output_features=dict(ACT), device="cpu")
+    policy = DMPOPolicy(cfg)
+    assert policy.config is cfg and cfg.generator == "meanflow" and cfg.num_inference_steps == 1
+    assert policy.model.action_dim == ACT["action"].shape[0]
+    assert sum(p.numel() for p in policy.parameters() if p.requires_grad) > 0
+    policy.eval()
+    chunk = policy.predict_action_chunk({"observation.state": torch.zeros(2, cfg.n_obs_steps, STATE["observation.state"].shape[0])})
+    assert chunk.shape == (2, cfg.horizon, ACT["action"].shape[0]) and torch.isfinite(chunk).all()
 
 
 @pytest.mark.parametrize("size", [84, 96, 64, 32])

@@ -47,7 +47,8 @@ def test_finetune_runs_on_task(task, tmp_path):
         for key in ("approx_kl", "clip_fraction", "explained_variance", "loss_critic", "loss_bc", "fps"):
             assert math.isfinite(row[key]), (key, row[key])
         assert row["actor_trained"]
-    assert 0.0 <= summary["final_eval"]["eval_success"] <= 1.0
+    ev = summary["final_eval"]  # one held-out episode: solved or not, at least one decision
+    assert ev["eval_success"] in (0.0, 1.0) and ev["eval_sampled_success"] in (0.0, 1.0) and ev["eval_decisions"] >= 1
 
     before = load_file(ckpt / "model.safetensors")
     ft_path = summary["checkpoint"]
