@@ -126,9 +126,18 @@ class RunDir:
             f.write(json.dumps(row) + "\n")
 
     def rows(self) -> list[dict[str, Any]]:
+        """The logged rows; a last line cut short (a kill while it was written) is dropped."""
         if not self.metrics_file.is_file():
             return []
-        return [json.loads(line) for line in self.metrics_file.read_text().splitlines() if line.strip()]
+        lines = [line for line in self.metrics_file.read_text().splitlines() if line.strip()]
+        rows = []
+        for i, line in enumerate(lines):
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as e:
+                if i < len(lines) - 1:
+                    raise ValueError(f"{self.metrics_file} line {i + 1} is not JSON ({e}); the file is damaged") from e
+        return rows
 
     def wall(self) -> float:
         """Seconds of this run, evaluations included, summed over resumed sessions (kept in ``history``)."""
