@@ -4,7 +4,6 @@ held-out evaluation -> checkpoints (see the package docstring), on the shared ru
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import time
 import warnings
@@ -69,7 +68,8 @@ def gpu_sim_factory(cfg: FinetuneConfig, actor):
 
 
 def _build(cfg: FinetuneConfig, checkpoint: str | None, init_from_ema: bool, obs_norm=None):
-    if get_algorithm(cfg.algo).build_actor is None:  # from scratch (TorchRL's Gaussian PPO)
+    algo = get_algorithm(cfg.algo)
+    if algo.build_actor is None:  # from scratch (TorchRL's Gaussian PPO)
         return _build_gaussian(cfg, obs_norm)
     from torchrl.objectives.value import GAE
 
@@ -94,7 +94,7 @@ def _build(cfg: FinetuneConfig, checkpoint: str | None, init_from_ema: bool, obs
             max_episode_steps=cfg.max_episode_steps, device=cfg.device)
     eval_env = make_dmpo_env(cfg.task, actor, num_envs=1, max_episode_steps=cfg.max_episode_steps,
                              device=cfg.device)
-    loss = get_algorithm(cfg.algo).build_loss(cfg, actor, critic, **ppo_kwargs)
+    loss = algo.build_loss(cfg, actor, critic, **ppo_kwargs)
     gamma = cfg.gamma ** actor.n_action_steps
     gae = GAE(gamma=gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
     actor_params = [p for p in actor.parameters() if p.requires_grad]
@@ -164,7 +164,7 @@ def run(cfg: FinetuneConfig) -> dict[str, Any]:
     def training_state() -> dict[str, Any]:
         return {
             "loss": loss.state_dict(), "actor_opt": actor_opt.state_dict(), "critic_opt": critic_opt.state_dict(),
-            "env_steps": env_steps, "config": dataclasses.asdict(cfg),
+            "env_steps": env_steps,
             **({"obs_loc": extra["loc"], "obs_scale": extra["scale"]} if "loc" in extra else {}),
         }
 

@@ -3,7 +3,6 @@ collector, on the shared run machinery of :mod:`torchrl_ext.training` (see the p
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import torch
@@ -119,8 +118,7 @@ def run(cfg: QLearnConfig) -> dict[str, Any]:
     eval_seed = held_out_seed(cfg.seed)
 
     def training_state() -> dict[str, Any]:
-        return {"loss": loss.state_dict(), "optim": optim.state_dict(), "env_steps": env_steps,
-                "config": dataclasses.asdict(cfg)}
+        return {"loss": loss.state_dict(), "optim": optim.state_dict(), "env_steps": env_steps}
 
     def save() -> Any:
         if cfg.algo == "mfq":

@@ -26,7 +26,9 @@ USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, KeyError, FileNotFou
 
 def one_line(err: BaseException) -> str:
     """The message of ``err`` (or of the error draccus wrapped) on one line."""
-    cause = err.__cause__ if err.__cause__ is not None and type(err).__name__ == "ParsingError" else err
+    from draccus.utils import ParsingError
+
+    cause = err.__cause__ if isinstance(err, ParsingError) and err.__cause__ is not None else err
     text = cause.args[0] if isinstance(cause, KeyError) and cause.args else str(cause)
     return " ".join(str(text).split())
 

@@ -81,6 +81,7 @@ class RunDir:
         self.prog, self.config_name, self.step_key = prog, config_name, step_key
         self.metrics_file = self.path / "metrics.jsonl"
         self.state: dict[str, Any] | None = None
+        self.config: dict[str, Any] = {}
         self.history: dict[str, Any] = {}
         self._t0 = time.perf_counter()
         self._wall_before = 0.0
@@ -111,7 +112,8 @@ class RunDir:
                                       "or choose another --output_dir")
             run._remove_leftovers()
         run.path.mkdir(parents=True, exist_ok=True)
-        _write_atomic(run.path / config_name, json.dumps(dataclasses.asdict(cfg), indent=2))
+        run.config = dataclasses.asdict(cfg)
+        _write_atomic(run.path / config_name, json.dumps(run.config, indent=2))
         return run
 
     @property
@@ -171,7 +173,8 @@ class RunDir:
 
         ``actor``: a checkpoint actor (``prepare_for_saving``: saved as a LeRobot ``pretrained_model/``) or
         any module (its ``state_dict`` as ``policy/model.safetensors``). ``state``: the trainer's training
-        state (tensors and plain containers); ``step_key``, ``history`` and the torch RNG state are added.
+        state (tensors and plain containers); ``step_key``, ``history``, ``config`` (the options the run was
+        opened with) and the torch RNG state are added.
         ``tensors``: extra safetensors files (``{file name: {key: tensor}}``)."""
         from safetensors.torch import save_file
 
@@ -190,7 +193,8 @@ class RunDir:
                       str(tmp / "policy" / "model.safetensors"))
         for name, flat in (tensors or {}).items():
             save_file({k: v.detach().contiguous().cpu() for k, v in flat.items()}, str(tmp / name))
-        full = {**state, self.step_key: step, "history": self.history, "torch_rng": torch.get_rng_state()}
+        full = {**state, self.step_key: step, "history": self.history, "config": self.config,
+                "torch_rng": torch.get_rng_state()}
         torch.save(full, tmp / "training_state.pt")
         if final.exists():  # the same step again (the final save after a periodic one)
             _point_last_at(ckpt_root, tmp.name)  # `last` is a complete checkpoint at every instant
